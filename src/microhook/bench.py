@@ -1,0 +1,38 @@
+"""``microhook bench TARGET``: speed benchmarks that print one JSON object each.
+
+Each target lives in the room that owns the code it measures; this table only names it.
+"""
+
+import argparse
+import importlib
+import json
+import sys
+
+TARGETS: dict[str, str] = {
+    "sim": "microhook.sim.bench:bench_sim",
+}
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("bench", help="speed benchmarks (JSON on stdout)")
+    parser.add_argument("target", choices=sorted(TARGETS))
+    parser.add_argument("--json", action="store_true", help="print JSON (the only format)")
+    parser.add_argument("--repeats", type=int, default=50, help="timed repetitions")
+    parser.add_argument(
+        "--option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="target-specific option, repeatable",
+    )
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    module_name, func_name = TARGETS[args.target].split(":")
+    func = getattr(importlib.import_module(module_name), func_name)
+    options = dict(opt.split("=", 1) for opt in args.option)
+    result = func(repeats=args.repeats, **options)
+    json.dump(result, sys.stdout, indent=2)
+    sys.stdout.write("\n")
+    return 0

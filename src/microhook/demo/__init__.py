@@ -1,0 +1,1 @@
+"""Demonstrations: the scripted four-stage expert and keyboard teleoperation."""

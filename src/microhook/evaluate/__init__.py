@@ -1,0 +1,1 @@
+"""Closed-loop evaluation: rollouts in the simulator, metrics, tables and the report."""

@@ -1,0 +1,1 @@
+"""Policies: frozen vision backbones, object attention, ACGL, modulation, ACT and baselines."""

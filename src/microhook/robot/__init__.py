@@ -1,0 +1,1 @@
+"""Real rig: camera and stage interfaces, the 150 ms control loop, safety and calibration."""

@@ -1,0 +1,1 @@
+"""Training loops, checkpoints and resumable runs for the policies in ``microhook.policy``."""
