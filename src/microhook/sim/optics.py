@@ -97,23 +97,34 @@ class DefocusBlur:
             position = np.full(absorbance.shape, float(position), dtype=np.float32)
         level = np.floor(position).astype(np.int32)
         frac = (position - level).astype(np.float32)
-        present = absorbance > 0
+        present = (absorbance.max(axis=-1) if absorbance.ndim == 3 else absorbance) > 0
         if not present.any():
             return
-        low = np.where(present, absorbance * (1.0 - frac), 0.0).astype(np.float32)
-        high = np.where(present, absorbance * frac, 0.0).astype(np.float32)
+        channels = (...,) if absorbance.ndim == 2 else (..., None)
+        low = absorbance * (1.0 - frac)[channels]
+        high = absorbance * frac[channels]
         used = np.unique(level[present])
         for k in np.union1d(used, used + 1):
             # Level k collects the lower share of pixels at k and the upper of those at k-1.
-            layer = np.where(level == k, low, 0.0) + np.where(level == k - 1, high, 0.0)
-            if layer.any():
-                self._blur_layer_into(out, layer.astype(np.float32), self.level_sigma(int(k)), top, left)
+            at_k, below_k = (level == k) & present, (level == k - 1) & present
+            if not (at_k.any() or below_k.any()):
+                continue
+            layer = np.where(at_k[channels], low, 0.0) + np.where(below_k[channels], high, 0.0)
+            self._blur_layer_into(
+                out, layer.astype(np.float32), at_k | below_k, self.level_sigma(int(k)), top, left
+            )
 
     def _blur_layer_into(
-        self, out: np.ndarray, layer: np.ndarray, sigma: float, top: int, left: int
+        self,
+        out: np.ndarray,
+        layer: np.ndarray,
+        support: np.ndarray,
+        sigma: float,
+        top: int,
+        left: int,
     ) -> None:
-        rows = np.flatnonzero(layer.any(axis=1))
-        cols = np.flatnonzero(layer.any(axis=0))
+        rows = np.flatnonzero(support.any(axis=1))
+        cols = np.flatnonzero(support.any(axis=0))
         factor = max(1, int(sigma / self.max_direct_sigma_px))
         pad = int(np.ceil(3.5 * sigma)) + 2 * factor
         r0, r1 = rows[0] - pad, rows[-1] + 1 + pad
@@ -121,7 +132,7 @@ class DefocusBlur:
         # Round the padded window up to whole downsampling blocks.
         r1 += (-(r1 - r0)) % factor
         c1 += (-(c1 - c0)) % factor
-        h, w = layer.shape
+        h, w = layer.shape[:2]
         crop = layer[max(r0, 0) : min(r1, h), max(c0, 0) : min(c1, w)]
         crop = cv2.copyMakeBorder(
             crop,
