@@ -254,18 +254,54 @@ class SetupConfig:
 # --- parsing --------------------------------------------------------------------------
 
 _POSITIVE = {
-    "um_per_px", "roi_px", "numerical_aperture", "wavelength_um", "sensor_pixel_um",
-    "magnification", "brightness", "field_scale_um", "full_well_e", "fiber_diameter_um",
-    "loop_inner_diameter_um", "loop_outer_diameter_um", "loop_aspect", "thread_width_um",
-    "neck_width_um", "free_length_um", "thickness_um", "edge_width_um", "texture_scale_um",
-    "trace_width_um", "support_width_um", "slip_deflection_um", "stick_deflection_um",
-    "max_lateral_deflection_um", "max_drag_um", "max_push_um", "body_diameter_um",
-    "tip_length_um", "tip_diameter_um", "point_length_um", "height_min_um", "height_max_um",
-    "control_period_s", "max_cycles", "max_step_um", "success_depth_um", "miss_depth_um",
+    "um_per_px",
+    "roi_px",
+    "numerical_aperture",
+    "wavelength_um",
+    "sensor_pixel_um",
+    "magnification",
+    "brightness",
+    "field_scale_um",
+    "full_well_e",
+    "fiber_diameter_um",
+    "loop_inner_diameter_um",
+    "loop_outer_diameter_um",
+    "loop_aspect",
+    "thread_width_um",
+    "neck_width_um",
+    "free_length_um",
+    "thickness_um",
+    "edge_width_um",
+    "texture_scale_um",
+    "trace_width_um",
+    "support_width_um",
+    "slip_deflection_um",
+    "stick_deflection_um",
+    "max_lateral_deflection_um",
+    "max_drag_um",
+    "max_push_um",
+    "body_diameter_um",
+    "tip_length_um",
+    "tip_diameter_um",
+    "point_length_um",
+    "height_min_um",
+    "height_max_um",
+    "control_period_s",
+    "max_cycles",
+    "max_step_um",
+    "success_depth_um",
+    "miss_depth_um",
 }
 _FRACTION = {
-    "absorbance", "edge_absorbance", "trace_absorbance", "support_absorbance",
-    "fiber_absorbance", "tint_absorbance", "vignetting", "specular", "texture_contrast",
+    "absorbance",
+    "edge_absorbance",
+    "trace_absorbance",
+    "support_absorbance",
+    "fiber_absorbance",
+    "tint_absorbance",
+    "vignetting",
+    "specular",
+    "texture_contrast",
 }
 
 
@@ -295,10 +331,12 @@ def _convert(value: Any, tp: Any, where: str, source: str) -> Any:
             return tuple(_convert(v, args[0], f"{where}[{i}]", source) for i, v in enumerate(value))
         if len(value) != len(args):
             raise SetupError(
-                f"{source}: field '{where}': expected a list of {len(args)} numbers, "
-                f"got {value!r}"
+                f"{source}: field '{where}': expected a list of {len(args)} numbers, got {value!r}"
             )
-        return tuple(_convert(v, a, f"{where}[{i}]", source) for i, (v, a) in enumerate(zip(value, args, strict=True)))
+        return tuple(
+            _convert(v, a, f"{where}[{i}]", source)
+            for i, (v, a) in enumerate(zip(value, args, strict=True))
+        )
     if origin in (typing.Union, types.UnionType):
         raise TypeError(f"unsupported annotation {tp}")
     if tp is bool:
@@ -365,7 +403,7 @@ def _resolve(name_or_path: str | Path) -> Path:
         return path
     builtin = SETUP_DIR / f"{name_or_path}.yaml"
     if not builtin.is_file():
-        choices = ", ".join(BUILTIN_SETUPS + ("eval_needle",))
+        choices = ", ".join(BUILTIN_SETUPS)
         raise FileNotFoundError(
             f"no setup named {name_or_path!r}: expected a built-in name ({choices}) "
             f"or a path to a .yaml file"

@@ -144,17 +144,18 @@ class DefocusBlur:
         )
         if factor > 1:
             small = cv2.resize(
-                crop, (crop.shape[1] // factor, crop.shape[0] // factor),
+                crop,
+                (crop.shape[1] // factor, crop.shape[0] // factor),
                 interpolation=cv2.INTER_AREA,
             )
             # Area averaging (a box of `factor` px) and linear upsampling (a triangle of
             # `factor` px) add (f^2-1)/12 + f^2/6 px^2 of variance; take it off the Gaussian.
             remaining = sigma**2 - (factor**2 - 1) / 12.0 - factor**2 / 6.0
             small_sigma = np.sqrt(max(remaining, 0.25)) / factor
-            small = cv2.GaussianBlur(
-                small, (0, 0), small_sigma, borderType=cv2.BORDER_REPLICATE
+            small = cv2.GaussianBlur(small, (0, 0), small_sigma, borderType=cv2.BORDER_REPLICATE)
+            blurred = cv2.resize(
+                small, (crop.shape[1], crop.shape[0]), interpolation=cv2.INTER_LINEAR
             )
-            blurred = cv2.resize(small, (crop.shape[1], crop.shape[0]), interpolation=cv2.INTER_LINEAR)
         else:
             blurred = cv2.GaussianBlur(crop, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
         # Place the window into `out` (in out's coordinates), clipping at out's border.
@@ -191,8 +192,6 @@ def expose(
     electrons = intensity * sensor.full_well_e
     if sensor.noise and rng is not None:
         noise_std = np.sqrt(np.maximum(electrons, 0.0) + sensor.read_noise_e**2)
-        electrons = electrons + noise_std * rng.standard_normal(
-            intensity.shape, dtype=np.float32
-        )
+        electrons = electrons + noise_std * rng.standard_normal(intensity.shape, dtype=np.float32)
     dn = electrons * (255.0 / sensor.full_well_e)
     return np.clip(dn + 0.5, 0, 255).astype(np.uint8)

@@ -112,16 +112,18 @@ class Renderer:
         self.margin = CANVAS_MARGIN_PX
         n = self.optics.roi_px + 2 * self.margin
         self.canvas_px = n
-        centres = (np.arange(n, dtype=np.float64) + 0.5 - self.margin - self.optics.roi_px / 2)
+        centres = np.arange(n, dtype=np.float64) + 0.5 - self.margin - self.optics.roi_px / 2
         centres *= self.optics.um_per_px
         self.x_C, self.y_C = np.meshgrid(centres, centres)
         rng = np.random.default_rng(scene.texture_seed)
         self.lamp = illumination_field(setup.illumination, self.optics, rng)
         self._fme_texture = self._smooth_noise(rng, 128, 3.0)
         self.background_A = self._render_background(rng)
-        self._fme_rest_A = self._render_fme(np.zeros(3), (slice(0, n), slice(0, n)))
+        self._fme_rest_A, self._fme_weight = self._render_fme()
         self._fme_A = self._fme_rest_A
         self._fme_deflection = np.zeros(3)
+        grid = np.arange(n, dtype=np.float32)
+        self._canvas_u, self._canvas_v = np.meshgrid(grid, grid)
 
     # --- helpers -------------------------------------------------------------------------
 
@@ -178,17 +180,23 @@ class Renderer:
                     direction = np.array([np.cos(angle), np.sin(angle)])
                     normal = np.array([-direction[1], direction[0]])
                     pts = centre + t[:, None] * direction + (0.5 * bend * t**2)[:, None] * normal
-                    diameter = max(4.0, rng.normal(bg.fiber_diameter_um, 0.25 * bg.fiber_diameter_um))
-                    thick = max(1, int(round(diameter / res)))
+                    diameter = max(
+                        4.0, rng.normal(bg.fiber_diameter_um, 0.25 * bg.fiber_diameter_um)
+                    )
+                    thick = max(1, round(diameter / res))
                     # A round fibre absorbs most along its centre line.
                     cv2.polylines(layer, [to_tex(pts)], False, 150, thick, cv2.LINE_AA, 4)
-                    cv2.polylines(layer, [to_tex(pts)], False, 255, max(1, thick // 2), cv2.LINE_AA, 4)
+                    cv2.polylines(
+                        layer, [to_tex(pts)], False, 255, max(1, thick // 2), cv2.LINE_AA, 4
+                    )
                 texture += layer.astype(np.float32) * (bg.fiber_absorbance / 255.0)
         for _ in range(bg.debris_count):
             centre = rng.uniform((x0, y0), (x0 + width * res, y0 + height * res))
             diameter = rng.uniform(*bg.debris_diameter_um)
             layer = np.zeros((height, width), dtype=np.uint8)
-            cv2.circle(layer, tuple(to_tex(centre)), int(diameter / res * 8), 255, -1, cv2.LINE_AA, 4)
+            cv2.circle(
+                layer, tuple(to_tex(centre)), int(diameter / res * 8), 255, -1, cv2.LINE_AA, 4
+            )
             texture += layer.astype(np.float32) * (rng.uniform(0.3, 0.8) / 255.0)
         texture = np.clip(texture, 0.0, 1.0)
         map_x = ((x_R - x0) / res - 0.5).astype(np.float32)
@@ -203,24 +211,15 @@ class Renderer:
 
     # --- electrode -----------------------------------------------------------------------
 
-    def _plane_shift(self, deflection_R: np.ndarray) -> np.ndarray:
-        """FME-plane (xi, eta) shift that images like the 3D loop deflection."""
-        R = self.scene.camera.R_CR
-        image_shift = (R @ deflection_R)[:2]
-        shift_R = np.linalg.solve(R[:2, :2], image_shift)
-        return self.scene.frame_axes @ shift_R
-
-    def _render_fme(self, deflection_R: np.ndarray, window: tuple[slice, slice]) -> np.ndarray:
-        """Blurred (canvas, 3) absorbance of the electrode, recomputed inside ``window``."""
+    def _render_fme(self) -> tuple[np.ndarray, np.ndarray]:
+        """Blurred (canvas, 3) absorbance of the electrode at rest, and per canvas pixel
+        the fraction of the loop's deflection that the thread there follows."""
         scene = self.scene
         cfg = scene.fme.config
         px = self.optics.um_per_px
-        x_R, y_R, z_C = self._plane_points(scene.loop_center_R[2], *window)
+        full = (slice(0, self.canvas_px), slice(0, self.canvas_px))
+        x_R, y_R, z_C = self._plane_points(scene.loop_center_R[2], *full)
         xi, eta = scene.to_fme_plane(x_R, y_R)
-        weight = scene.fme.deflection_weight(xi)
-        shift = self._plane_shift(deflection_R)
-        xi = xi - weight * shift[0]
-        eta = eta - weight * shift[1]
         shape = scene.fme
         body = sdf_to_pixels(shape.body_sdf(xi, eta))
         cover = coverage_from_sdf(body)
@@ -235,9 +234,12 @@ class Renderer:
         )
         poly = cover * cfg.absorbance * np.clip(1.0 + cfg.texture_contrast * texture, 0.2, 2.0)
         poly = np.clip(poly + cfg.edge_absorbance * edge, 0.0, 1.0)
-        traces = coverage_from_sdf(
-            sdf_to_pixels(np.maximum(shape.trace_sdf(xi, eta), shape.body_sdf(xi, eta)))
-        ) * cfg.trace_absorbance
+        traces = (
+            coverage_from_sdf(
+                sdf_to_pixels(np.maximum(shape.trace_sdf(xi, eta), shape.body_sdf(xi, eta)))
+            )
+            * cfg.trace_absorbance
+        )
         support = coverage_from_sdf(sdf_to_pixels(shape.support_sdf(xi, eta)))
         support *= cfg.support_absorbance
         tint = np.asarray(cfg.color, dtype=np.float32)
@@ -247,14 +249,17 @@ class Renderer:
             * (1.0 - support[..., None] * SUPPORT_TINT)
         )
         absorb = (1.0 - transmit).astype(np.float32)
-        lift = (scene.camera.R_CR @ deflection_R)[2] * weight
-        dz = (z_C + lift - scene.camera.z_focus).astype(np.float32)
+        dz = (z_C - scene.camera.z_focus).astype(np.float32)
         out = np.zeros(absorb.shape, dtype=np.float32)
         self.blur.blur_into(out, absorb, dz, 0, 0)
-        return out
+        return out, scene.fme.deflection_weight(xi).astype(np.float32)
 
     def fme_absorbance(self, deflection_R: np.ndarray) -> np.ndarray:
-        """Blurred electrode absorbance on the canvas, for a loop deflection (um, {R})."""
+        """Blurred electrode absorbance on the canvas, for a loop deflection (um, {R}).
+
+        The deflected electrode is the rest image warped by the thread's displacement
+        field (smooth, at most a few um, so warping and defocus blur commute).
+        """
         deflection_R = np.asarray(deflection_R, dtype=float)
         if np.allclose(deflection_R, self._fme_deflection, atol=1e-3):
             return self._fme_A
@@ -262,28 +267,13 @@ class Renderer:
         if np.allclose(deflection_R, 0.0, atol=1e-3):
             self._fme_A = self._fme_rest_A
             return self._fme_A
-        # Only the part of the thread that follows the deflection by > 0.02 px changes.
-        shift_px = np.linalg.norm(self._plane_shift(deflection_R)) / self.optics.um_per_px
-        cfg = self.scene.fme.config
-        r_out = 0.5 * cfg.loop_outer_diameter_um
-        reach = r_out + (cfg.free_length_um - r_out) * (1.0 - np.sqrt(min(1.0, 0.02 / shift_px)))
-        centre = self.scene.camera.project(self.scene.loop_center_R)[:2] + self.margin
-        sigma_max = float(self.blur.sigma_px(np.array(600.0)))
-        pad = int(np.ceil(4 * sigma_max)) + 4
-        half = int(np.ceil(reach / self.optics.um_per_px + shift_px)) + pad
-        n = self.canvas_px
-        r0, r1 = max(int(centre[1]) - half, 0), min(int(centre[1]) + half, n)
-        c0, c1 = max(int(centre[0]) - half, 0), min(int(centre[0]) + half, n)
-        if r1 <= r0 or c1 <= c0:
-            return self._fme_rest_A
-        patch = self._render_fme(deflection_R, (slice(r0, r1), slice(c0, c1)))
-        result = self._fme_rest_A.copy()
-        # Keep the patch's interior: its rim lacks the blur from outside the window.
-        ir0, ir1 = (r0 + pad if r0 > 0 else 0), (r1 - pad if r1 < n else n)
-        ic0, ic1 = (c0 + pad if c0 > 0 else 0), (c1 - pad if c1 < n else n)
-        result[ir0:ir1, ic0:ic1] = patch[ir0 - r0 : ir1 - r0, ic0 - c0 : ic1 - c0]
-        self._fme_A = result
-        return result
+        shift_px = (self.scene.camera.R_CR @ deflection_R)[:2] / self.optics.um_per_px
+        map_x = self._canvas_u - self._fme_weight * np.float32(shift_px[0])
+        map_y = self._canvas_v - self._fme_weight * np.float32(shift_px[1])
+        self._fme_A = cv2.remap(
+            self._fme_rest_A, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
+        return self._fme_A
 
     # --- needle --------------------------------------------------------------------------
 
@@ -324,14 +314,14 @@ class Renderer:
         glint = 1.0 - cfg.specular * np.exp(-((du / (0.3 * big)) ** 2))
         absorb = coverage * cfg.absorbance * np.where(on_body, glint, 1.0)
         depth = tip_C[2] - np.maximum(s, 0.0) * cos_t
-        self.blur.blur_into(out, absorb.astype(np.float32), (depth - cam.z_focus).astype(np.float32), r0, c0)
+        self.blur.blur_into(
+            out, absorb.astype(np.float32), (depth - cam.z_focus).astype(np.float32), r0, c0
+        )
         return out
 
     # --- frame ---------------------------------------------------------------------------
 
-    def render(
-        self, tip_R: np.ndarray, deflection_R: np.ndarray, frame_index: int
-    ) -> np.ndarray:
+    def render(self, tip_R: np.ndarray, deflection_R: np.ndarray, frame_index: int) -> np.ndarray:
         """The (H, W, 3) uint8 RGB ROI image."""
         fme = self._to_roi(self.fme_absorbance(deflection_R))
         needle = self._to_roi(self.needle_absorbance(np.asarray(tip_R, dtype=float)))

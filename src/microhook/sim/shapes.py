@@ -87,7 +87,9 @@ class FMEShape:
         ring = ellipse_sdf(xi, eta, *self.outer_axes)
         # Width blends from the neck at the loop to the full thread over 150 um.
         blend = np.clip((xi - 0.5 * c.loop_outer_diameter_um) / 150.0, 0.0, 1.0)
-        width = c.neck_width_um + (c.thread_width_um - c.neck_width_um) * blend * blend * (3 - 2 * blend)
+        width = c.neck_width_um + (c.thread_width_um - c.neck_width_um) * blend * blend * (
+            3 - 2 * blend
+        )
         thread = np.maximum(np.abs(eta - self.centreline(xi)) - width / 2.0, -xi)
         return np.maximum(np.minimum(ring, thread), -self.hole_sdf(xi, eta))
 

@@ -1,0 +1,160 @@
+"""Gymnasium environment ``microhook/Hooking-v0`` and the simulated 3-axis stage.
+
+Observation: the 384x384 RGB ROI image (uint8). Action: a relative needle move in um,
+in {C} by default (``action_frame="C"``); with ``action_frame="R"`` actions are in {R}
+(threading moves along R's Z with R's X corrections). Either way the move is converted
+to {R}, limited to ``episode.max_step_um`` per axis and executed by stages with 1 um
+resolution. One step is one 150 ms control cycle.
+
+``info`` holds the ground truth of the new frame (tip and loop boxes in pixels, 3D
+positions in {R}, defocus and blur), the stage reading ``position_R``, the contact
+state and, when the episode ends, ``outcome`` (success or the failure cause).
+``reset(options={"tip_R": [x, y, z]})`` places the needle by hand.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+
+from microhook.sim.config import NeedleConfig, SetupConfig, load_needle, load_setup
+from microhook.sim.contact import OUT_OF_VIEW, SUCCESS, TIME_LIMIT, ContactModel
+from microhook.sim.render import Renderer, ground_truth
+from microhook.sim.scene import Scene, sample_scene
+
+
+class Stage:
+    """Three linear stages along R's X, Y, Z, quantised to ``resolution_um``.
+
+    Relative moves accumulate on a continuous target and the reading is the target
+    rounded to the resolution, so repeated small moves in {C} do not drift.
+    """
+
+    def __init__(self, position_R: np.ndarray, resolution_um: float = 1.0) -> None:
+        self.resolution_um = resolution_um
+        self._target = np.asarray(position_R, dtype=float).copy()
+
+    @property
+    def position_R(self) -> np.ndarray:
+        return np.round(self._target / self.resolution_um) * self.resolution_um
+
+    def move(self, delta_R: np.ndarray) -> np.ndarray:
+        """Move by ``delta_R`` (um) and return the new reading."""
+        self._target = self._target + np.asarray(delta_R, dtype=float)
+        return self.position_R
+
+
+def _as_setup(setup: str | Path | SetupConfig) -> SetupConfig:
+    return setup if isinstance(setup, SetupConfig) else load_setup(setup)
+
+
+def _as_needle(needle: str | Path | NeedleConfig | None) -> NeedleConfig | None:
+    if needle is None or isinstance(needle, NeedleConfig):
+        return needle
+    return load_needle(needle)
+
+
+class HookingEnv(gymnasium.Env):
+    """Needle-micro-loop hooking under the simulated monocular microscope."""
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 1 / 0.15}
+
+    def __init__(
+        self,
+        setup: str | Path | SetupConfig = "standard",
+        needle: str | Path | NeedleConfig | None = None,
+        action_frame: Literal["C", "R"] = "C",
+        noise: bool | None = None,
+        max_cycles: int | None = None,
+        render_mode: str | None = "rgb_array",
+    ) -> None:
+        if action_frame not in ("C", "R"):
+            raise ValueError(f"action_frame: expected 'C' or 'R', got {action_frame!r}")
+        self.setup = _as_setup(setup)
+        self.needle_config = _as_needle(needle)
+        self.action_frame = action_frame
+        self.noise = noise
+        self.max_cycles = max_cycles or self.setup.episode.max_cycles
+        self.render_mode = render_mode
+        n = self.setup.optics.roi_px
+        self.observation_space = spaces.Box(0, 255, (n, n, 3), dtype=np.uint8)
+        step = self.setup.episode.max_step_um
+        self.action_space = spaces.Box(-step, step, (3,), dtype=np.float32)
+        self.scene: Scene | None = None
+        self._image: np.ndarray | None = None
+
+    # --- gymnasium API -------------------------------------------------------------------
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        scene_seed = int(seed) if seed is not None else int(self.np_random.integers(2**31))
+        self.scene = sample_scene(self.setup, scene_seed, self.needle_config)
+        self.renderer = Renderer(self.scene, noise=self.noise)
+        self.contact = ContactModel(self.scene)
+        tip = self.scene.tip_start_R
+        if options and "tip_R" in options:
+            tip = np.asarray(options["tip_R"], dtype=float)
+            if tip.shape != (3,) or not np.isfinite(tip).all():
+                raise ValueError(f"options['tip_R']: expected 3 finite numbers (um), got {tip}")
+        self.stage = Stage(tip)
+        self.cycle = 0
+        self._image = self.renderer.render(self.stage.position_R, np.zeros(3), 0)
+        return self._image, self._info(None)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if self.scene is None:
+            raise RuntimeError("call reset() before step()")
+        action = np.asarray(action, dtype=float)
+        if action.shape != (3,) or not np.isfinite(action).all():
+            raise ValueError(f"action: expected 3 finite numbers (um), got {action}")
+        delta_R = self.camera.to_robot(action) if self.action_frame == "C" else action
+        step = self.setup.episode.max_step_um
+        delta_R = np.clip(delta_R, -step, step)
+        before = self.stage.position_R
+        after = self.stage.move(delta_R)
+        state = self.contact.advance(before, after)
+        self.cycle += 1
+        outcome = state.outcome
+        if outcome is None and not self.camera.in_view(after):
+            outcome = OUT_OF_VIEW
+        terminated = outcome is not None
+        truncated = not terminated and self.cycle >= self.max_cycles
+        if truncated:
+            outcome = TIME_LIMIT
+        self._image = self.renderer.render(after, state.deflection_R, self.cycle)
+        reward = 1.0 if outcome == SUCCESS else 0.0
+        return self._image, reward, terminated, truncated, self._info(outcome)
+
+    def render(self) -> np.ndarray | None:
+        return self._image
+
+    # --- helpers -------------------------------------------------------------------------
+
+    @property
+    def camera(self):
+        return self.scene.camera
+
+    @property
+    def R_CR(self) -> np.ndarray:
+        return self.scene.camera.R_CR
+
+    def _info(self, outcome: str | None) -> dict[str, Any]:
+        state = self.contact.state
+        truth = ground_truth(self.scene, self.stage.position_R, state.deflection_R)
+        return {
+            **truth.as_dict(),
+            "position_R": self.stage.position_R.copy(),
+            "cycle": self.cycle,
+            "time_s": self.cycle * self.setup.episode.control_period_s,
+            "contact": state.contact,
+            "rim_contact": state.rim_contact,
+            "deflection_R": state.deflection_R.copy(),
+            "outcome": outcome,
+            "seed": self.scene.seed,
+        }
