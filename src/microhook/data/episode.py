@@ -190,7 +190,7 @@ def _check_spec(
     dims: dict[str, int],
 ) -> None:
     """Check dtype and shape of an array or h5py dataset; bind free symbols in ``dims``."""
-    shown = "(" + ", ".join(str(s) for s in template) + ")"
+    shown = "(" + ", ".join(str(s) for s in template) + ("," if len(template) == 1 else "") + ")"
     bound = ", ".join(f"{k} = {v}" for k, v in dims.items() if k in template)
     expected = f"{dtype} array of shape {shown}" + (f" with {bound}" if bound else "")
     if not isinstance(obj, np.ndarray | h5py.Dataset):
