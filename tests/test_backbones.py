@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import onnx
 import onnxruntime as ort
@@ -303,3 +305,20 @@ def test_invalid_geometry_is_refused():
         build_backbone("dinov2_vits14", random_weights=True, stride=7, input_size=60)
     with pytest.raises(ValueError, match="block must be"):
         build_backbone("dinov2_vits14", random_weights=True, block=12)
+
+
+# --------------------------------------------------------------------------- benchmark
+
+
+def test_bench_features_runs_from_the_command_line(capsys):
+    from microhook.cli import main
+
+    argv = ["bench", "features", "--backbone", "resnet18", "--repeats", "2", "--json"]
+    for option in ("frame_size=64", "input_size=64", "batches=1,2"):
+        argv += ["--option", option]
+    assert main(argv) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["backbone"]["name"] == "resnet18"
+    assert result["backbone"]["weights_id"] == "random:0"
+    assert [r["batch"] for r in result["results"]] == [1, 2]
+    assert all(r["runs"] >= 1 and r["images_per_s"] > 0 for r in result["results"])

@@ -10,6 +10,7 @@ import sys
 
 TARGETS: dict[str, str] = {
     "sim": "microhook.sim.bench:bench_sim",
+    "features": "microhook.policy.bench:bench_features",
 }
 
 
@@ -18,6 +19,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("target", choices=sorted(TARGETS))
     parser.add_argument("--json", action="store_true", help="print JSON (the only format)")
     parser.add_argument("--repeats", type=int, default=50, help="timed repetitions")
+    parser.add_argument("--backbone", help="backbone for `features` (same as --option backbone=)")
     parser.add_argument(
         "--option",
         action="append",
@@ -32,6 +34,8 @@ def run(args: argparse.Namespace) -> int:
     module_name, func_name = TARGETS[args.target].split(":")
     func = getattr(importlib.import_module(module_name), func_name)
     options = dict(opt.split("=", 1) for opt in args.option)
+    if args.backbone:
+        options["backbone"] = args.backbone
     result = func(repeats=args.repeats, **options)
     json.dump(result, sys.stdout, indent=2)
     sys.stdout.write("\n")

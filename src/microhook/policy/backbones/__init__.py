@@ -24,6 +24,8 @@ from microhook.policy.backbones.cnn import EfficientNetLite0Backbone, ResNet18Ba
 from microhook.policy.backbones.vit import VIT_PRESETS, build_dinov2_vits14, build_dinov3_vitb16
 
 DEFAULT_BACKBONE = "dinov2_vits14"
+# Backbones whose weights no package ships: the user brings a file (or asks for random).
+USER_WEIGHTS = frozenset({"dinov3_vitb16", "resnet18"})
 
 BACKBONES: dict[str, Callable[..., Backbone]] = {
     "dinov2_vits14": build_dinov2_vits14,
@@ -68,6 +70,7 @@ __all__ = [
     "BACKBONES",
     "DEFAULT_BACKBONE",
     "FEATURES_VERSION",
+    "USER_WEIGHTS",
     "VIT_PRESETS",
     "Backbone",
     "build_backbone",
