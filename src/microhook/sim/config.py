@@ -148,9 +148,9 @@ class FMEConfig:
     """Rotation of the holder (thread direction) about R's Z, from R's +X."""
     holder_angle_jitter_deg: float = 5.0
     """Uniform random jitter added to the holder angle per scene."""
-    slip_deflection_um: float = 4.0
+    slip_deflection_um: float = 6.5
     """Lateral rim deflection below which the needle slides along the rim."""
-    stick_deflection_um: float = 6.0
+    stick_deflection_um: float = 7.5
     """Lateral deflection at which the rim sticks to the needle and is dragged along."""
     max_lateral_deflection_um: float = 14.0
     """Lateral deflection beyond which the loop is bent off (failure)."""
@@ -170,9 +170,9 @@ class NeedleConfig:
     """Diameter of the needle body."""
     tip_length_um: float = 300.0
     """Length of the stepped tip, from the step to the point."""
-    tip_diameter_um: float = 24.0
+    tip_diameter_um: float = 28.0
     """Diameter of the stepped tip (under 30 um)."""
-    point_length_um: float = 40.0
+    point_length_um: float = 30.0
     """Length of the conical point at the distal end."""
     absorbance: float = 0.95
     """Absorbance of the metal (nearly opaque)."""

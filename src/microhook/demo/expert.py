@@ -1,0 +1,180 @@
+"""Scripted expert: the paper's four-stage unidirectional strategy played like a person.
+
+The expert sees what an operator sees, not the simulator's state: its estimate of the
+tip's image position is noisier the more the tip is defocused (noise correlated from
+cycle to cycle, as a person's misjudgement is), it judges the tip's defocus with a
+relative error, it reacts to what it saw ``reaction_delay_cycles`` ago, and it presses
+keys with fixed increments, sometimes one increment too many, corrected afterwards.
+
+Stages (paper Fig. 2c): 1 coarse alignment in C's XY while the tip is blurred; 2
+approach along C's Z keeping the alignment; 3 fine alignment in small steps and advance
+along C's Z until the loop is seen to deflect (the tip touches its inner edge); 4
+threading along R's Z with small R's X corrections, the threading flag set from the
+first threading command on. Depth never decreases: no palpation.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from microhook.sim.optics import psf_sigma_um
+
+COARSE, APPROACH, FINE, THREADING = 1, 2, 3, 4
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """Key increments (um) and the perception model of the scripted expert."""
+
+    coarse_step_um: float = 40.0
+    """In-plane key step while far from alignment (more than 60 um off)."""
+    medium_step_um: float = 10.0
+    """In-plane key step between 12 and 60 um off."""
+    fine_step_um: float = 2.0
+    """In-plane key step for fine alignment."""
+    depth_steps_um: tuple[float, float, float] = (100.0, 50.0, 15.0)
+    """C's Z steps while the judged defocus is over 800 um, over 300 um, and below."""
+    contact_step_um: float = 2.0
+    """C's Z step in stage 3, until the rim is touched."""
+    thread_step_um: float = 8.0
+    """R's Z step while threading."""
+    thread_correction_um: float = 1.0
+    """R's X correction step while threading."""
+    coarse_tolerance_um: float = 25.0
+    """Stage 1 ends when the judged in-plane error is below this."""
+    approach_tolerance_um: float = 8.0
+    """Stage 2 corrects the alignment when the error exceeds this."""
+    fine_tolerance_um: float = 4.0
+    """Stage 3 corrects the alignment beyond this error while it advances."""
+    thread_tolerance_um: float = 3.0
+    """Threading corrects R's X beyond this error."""
+    fine_defocus_um: float = 45.0
+    """Judged defocus below which stage 3 starts."""
+    aim_offset_um: float = 0.0
+    """Aim point relative to the loop centre along the image's v (negative: the near rim),
+    so that the approach along C's Z enters the loop well before it meets the far rim."""
+    reaction_delay_cycles: int = 1
+    """Cycles between seeing and acting (150 ms each)."""
+    position_noise_px: float = 0.4
+    """Tip localisation error (std) when in focus."""
+    blur_noise_gain: float = 0.3
+    """Extra localisation error per pixel of blur sigma."""
+    loop_noise_px: float = 0.3
+    """Loop localisation error (in focus)."""
+    noise_correlation: float = 0.7
+    """Cycle-to-cycle correlation of the localisation errors."""
+    defocus_judgement_error: float = 0.25
+    """Relative error of the judged tip defocus."""
+    overshoot_probability: float = 0.12
+    """Chance that an in-plane key is pressed once too often."""
+    deflection_cue_um: float = 1.0
+    """Loop deflection at which the operator sees the contact."""
+
+
+@dataclass(frozen=True)
+class Command:
+    """One control cycle's command."""
+
+    delta: np.ndarray
+    """Relative move (um) in ``frame``."""
+    frame: str
+    """"C" or "R"."""
+    threading: bool
+    """Threading flag b_t of this cycle."""
+    stage: int
+    """Stage 1-4 of the strategy."""
+
+
+class ScriptedExpert:
+    """Plays one episode; call ``act(info)`` once per cycle with the env's info dict."""
+
+    def __init__(self, config: ExpertConfig, R_CR: np.ndarray, optics: Any, seed: int) -> None:
+        self.config = config
+        self.R_CR = np.asarray(R_CR)
+        self.optics = optics
+        self.rng = np.random.default_rng(seed)
+        self.stage = COARSE
+        self.threading = False
+        self._seen: deque[dict[str, Any]] = deque(maxlen=config.reaction_delay_cycles + 1)
+        self._tip_noise = np.zeros(2)
+        self._loop_noise = np.zeros(2)
+
+    def _perceive(self, info: dict[str, Any]) -> dict[str, Any]:
+        """What the operator reads off the current image."""
+        c = self.config
+        px = self.optics.um_per_px
+        blur_px = float(psf_sigma_um(info["tip_defocus_um"], self.optics)) / px
+        rho = c.noise_correlation
+        innovation = np.sqrt(1.0 - rho**2)
+        tip_std = (c.position_noise_px + c.blur_noise_gain * blur_px) * px
+        self._tip_noise = rho * self._tip_noise + innovation * self.rng.normal(0, tip_std, 2)
+        loop_std = c.loop_noise_px * px
+        self._loop_noise = rho * self._loop_noise + innovation * self.rng.normal(0, loop_std, 2)
+        tip_xy = (self.R_CR @ info["tip_R"])[:2] + self._tip_noise
+        loop_xy = (self.R_CR @ info["loop_R"])[:2] + self._loop_noise
+        defocus = abs(info["tip_defocus_um"]) * (1.0 + c.defocus_judgement_error * self.rng.normal())
+        return {
+            "error_xy": loop_xy + np.array([0.0, c.aim_offset_um]) - tip_xy,
+            "defocus": abs(defocus),
+            "deflected": float(np.linalg.norm(info["deflection_R"])) > c.deflection_cue_um,
+        }
+
+    def _key_steps(self, error: np.ndarray, tolerance: float, fine_only: bool = False) -> np.ndarray:
+        """In-plane key presses for each axis: fixed increments, sometimes one too many."""
+        c = self.config
+        move = np.zeros(2)
+        for axis in range(2):
+            e = error[axis]
+            if abs(e) <= tolerance:
+                continue
+            if fine_only or abs(e) <= 12.0:
+                step = c.fine_step_um
+            elif abs(e) <= 60.0:
+                step = c.medium_step_um
+            else:
+                step = c.coarse_step_um
+            presses = 1
+            if self.rng.random() < c.overshoot_probability:
+                presses += 1
+            move[axis] = np.sign(e) * step * presses
+        return move
+
+    def act(self, info: dict[str, Any]) -> Command:
+        """The command for this cycle, from what was seen ``reaction_delay`` cycles ago."""
+        self._seen.append(self._perceive(info))
+        seen = self._seen[0]
+        c = self.config
+        if self.stage == THREADING or (self.stage == FINE and seen["deflected"]):
+            self.stage = THREADING
+            self.threading = True
+            error_x = seen["error_xy"][0]
+            correction = 0.0
+            if abs(error_x) > c.thread_tolerance_um:
+                correction = np.sign(error_x) * c.thread_correction_um
+            delta = np.array([correction, 0.0, c.thread_step_um])
+            return Command(delta, "R", True, THREADING)
+        error = seen["error_xy"]
+        if self.stage == COARSE:
+            if np.linalg.norm(error) > c.coarse_tolerance_um:
+                return self._in_plane(self._key_steps(error, c.coarse_tolerance_um / 2), COARSE)
+            self.stage = APPROACH
+        if self.stage == APPROACH:
+            if seen["defocus"] > c.fine_defocus_um:
+                # Depth keys and alignment keys are pressed together while approaching.
+                fix = self._key_steps(error, c.approach_tolerance_um)
+                far, mid, near = c.depth_steps_um
+                defocus = seen["defocus"]
+                dz = far if defocus > 800.0 else mid if defocus > 300.0 else near
+                return Command(np.array([fix[0], fix[1], dz]), "C", False, APPROACH)
+            self.stage = FINE
+        # Fine alignment and the advance go together: small corrections while creeping in.
+        fix = self._key_steps(error, c.fine_tolerance_um, fine_only=True)
+        return Command(np.array([fix[0], fix[1], c.contact_step_um]), "C", False, FINE)
+
+    @staticmethod
+    def _in_plane(move: np.ndarray, stage: int) -> Command:
+        return Command(np.array([move[0], move[1], 0.0]), "C", False, stage)
