@@ -162,6 +162,18 @@ def test_optional_fields_and_unicode(tmp_path: Path) -> None:
     assert back.setup_config is None and back.outcome == ""
 
 
+def test_numpy_scalars_are_accepted_and_read_back_as_python(tmp_path: Path) -> None:
+    ep = dataclasses.replace(
+        make_episode(), seed=np.int64(7), success=np.bool_(False), um_per_px=np.float32(2.5)
+    )
+    write_episode(tmp_path / "ep.h5", ep)
+    back = read_episode(tmp_path / "ep.h5")
+    assert (back.seed, back.success, back.um_per_px) == (7, False, 2.5)
+    assert (type(back.seed), type(back.success), type(back.um_per_px)) == (int, bool, float)
+    with pytest.raises(EpisodeError, match="seed"):
+        write_episode(tmp_path / "ep.h5", dataclasses.replace(ep, seed=True))
+
+
 def test_images_are_chunked_per_frame_and_compressed(tmp_path: Path) -> None:
     write_episode(tmp_path / "ep.h5", make_episode())
     with h5py.File(tmp_path / "ep.h5", "r") as f:

@@ -86,7 +86,6 @@ def split_episodes(
 class _Targets:
     """One episode's per-frame targets, computed once at dataset construction."""
 
-    path: Path
     chunks: np.ndarray
     mask: np.ndarray
     progress: np.ndarray
@@ -102,7 +101,7 @@ def _targets(path: Path, config: DatasetConfig) -> _Targets:
     except ValueError as exc:
         raise EpisodeError(f"{path}: field 'threading': {exc}", str(path), "threading") from exc
     chunks, mask = action_chunks(ep.position_R, ep.R_CR, config.chunk)
-    return _Targets(path, chunks, mask, progress, ep.threading.astype(np.int64), stage)
+    return _Targets(chunks, mask, progress, ep.threading.astype(np.int64), stage)
 
 
 class EpisodeDataset(Dataset[dict[str, torch.Tensor]]):

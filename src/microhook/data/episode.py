@@ -259,16 +259,16 @@ def _check_scalars(where: str, values: Mapping[str, Any]) -> None:
         _fail(where, "format_version", f"one of {SUPPORTED_VERSIONS}", repr(version))
     for name in ("um_per_px", "control_period_s"):
         value = values[name]
-        if not (isinstance(value, float) and math.isfinite(value) and value > 0):
+        if not (isinstance(value, float | np.floating) and math.isfinite(value) and value > 0):
             _fail(where, name, "a finite float > 0", repr(value))
     for name in ("setup", "needle", "outcome"):
         if not isinstance(values[name], str):
             _fail(where, name, "a string", type(values[name]).__name__)
     if values["source"] not in SOURCES:
         _fail(where, "source", f"one of {SOURCES}", repr(values["source"]))
-    if not isinstance(values["seed"], int) or isinstance(values["seed"], bool):
+    if not isinstance(values["seed"], int | np.integer) or isinstance(values["seed"], bool):
         _fail(where, "seed", "an int", repr(values["seed"]))
-    if not isinstance(values["success"], bool):
+    if not isinstance(values["success"], bool | np.bool_):
         _fail(where, "success", "a bool", repr(values["success"]))
     for name in ("setup_config", "needle_config"):
         if values[name] is not None:
