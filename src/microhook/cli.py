@@ -7,6 +7,8 @@ import sys
 # module -> function that adds its sub-parser(s); imported lazily so `--help` stays fast.
 SUBCOMMANDS: list[str] = [
     "microhook.sim.cli",
+    "microhook.demo.cli",
+    "microhook.reproduce",
     "microhook.bench",
 ]
 
