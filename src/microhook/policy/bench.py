@@ -85,5 +85,7 @@ def bench_features(
         "device": "cpu",
         "cpu": platform.processor() or platform.machine(),
         "torch": torch.__version__,
+        # other processes on the machine skew CPU timings; record how busy it was
+        "load_average_1min": round(os.getloadavg()[0], 2),
         "results": results,
     }
