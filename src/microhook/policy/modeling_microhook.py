@@ -1,0 +1,235 @@
+"""MicroHookACT and the ACT-family baselines, on top of a backbone's feature map.
+
+Every method is "visual module -> ACT" with the same ACT configuration (paper III-C):
+
+* ``microhookact``: 1x1 projection to D -> object attention -> F = H * A -> ACGL tokens
+  (64 global + 121 local) -> modulated by the predicted progress (eq. 7-8);
+* ``microhookact_noadapt``: the same tokens concatenated without modulation;
+* ``dinov3act`` / ``microact3d``: the raw feature map (frozen ViT or ResNet-18),
+  projected to D, average-pooled to at most ``max_raw_tokens`` and given a 2D position
+  embedding;
+* ``hlf``: three such raw-feature ACT policies (coarse alignment, fine alignment,
+  threading) trained on the stage-split data, and a stage selector.
+
+Inputs are feature maps (B, C, H, W) from the (frozen, cached) backbone; actions are
+normalised chunks (B, k, 3). The loss is eq. 9: L1 + beta KL + gamma L2 progress.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from microhook.policy.acgl import ACGL, ProgressHead, modulation_weights
+from microhook.policy.act import ACT, kl_divergence
+from microhook.policy.attention import ObjectAttention, attention_centroid
+from microhook.policy.configuration_microhook import PolicyConfig
+
+N_STAGES = 3
+
+
+@dataclass
+class VisualOutput:
+    """Tokens for ACT and what there is to visualise about them."""
+
+    tokens: torch.Tensor
+    """(B, N, D) visual tokens with position embeddings."""
+    progress: torch.Tensor | None = None
+    """(B,) predicted progress p (eq. 6 units)."""
+    attention: torch.Tensor | None = None
+    """(B, H, W) object attention A^L."""
+    centroid: torch.Tensor | None = None
+    """(B, 2) attention centroid (x, y) in token units."""
+    w_global: torch.Tensor | None = None
+    """(B,) modulation weight of the global coarse tokens."""
+    w_local: torch.Tensor | None = None
+    """(B,) modulation weight of the local fine tokens."""
+    global_tokens: torch.Tensor | None = None
+    """(B, 64, D) F_GC before modulation (for the PCA figure)."""
+    local_tokens: torch.Tensor | None = None
+    """(B, 121, D) F_LF before modulation."""
+
+
+class MicroHookVisual(nn.Module):
+    """Projection, object attention, ACGL and progress modulation (paper II-B to II-D)."""
+
+    def __init__(
+        self, config: PolicyConfig, in_channels: int, grid: tuple[int, int], adaptive: bool = True
+    ) -> None:
+        super().__init__()
+        self.config = config
+        self.grid = grid
+        self.adaptive = adaptive
+        self.proj = nn.Conv2d(in_channels, config.dim, kernel_size=1)
+        self.attention = ObjectAttention(config.dim, config.slot_iterations)
+        self.acgl = ACGL(config.dim, grid, config.global_pool, config.local_size)
+        self.progress = ProgressHead(config.dim)
+
+    def forward(self, features: torch.Tensor) -> VisualOutput:
+        h, w = self.grid
+        projected = self.proj(features)  # H: (B, D, h, w)
+        attn, slot = self.attention(projected.flatten(2).transpose(1, 2))
+        attentive = projected * attn.view(-1, 1, h, w)  # F = H * A^L
+        centroid = attention_centroid(attn, h, w)
+        coarse, fine = self.acgl(attentive, centroid)
+        progress = self.progress(slot)
+        if self.adaptive:
+            # The weights follow the predicted progress; p learns from its own loss only.
+            w_global, w_local = modulation_weights(
+                progress.detach(), self.config.delta, self.config.tau
+            )
+        else:
+            w_global = w_local = torch.ones_like(progress)
+        tokens = torch.cat([w_global[:, None, None] * coarse, w_local[:, None, None] * fine], 1)
+        return VisualOutput(
+            tokens=tokens,
+            progress=progress,
+            attention=attn.view(-1, h, w),
+            centroid=centroid,
+            w_global=w_global,
+            w_local=w_local,
+            global_tokens=coarse,
+            local_tokens=fine,
+        )
+
+
+class RawVisual(nn.Module):
+    """The raw feature map as ACT's tokens (DINOv3ACT, MicroACT-3D, HLF)."""
+
+    def __init__(self, config: PolicyConfig, in_channels: int, grid: tuple[int, int]) -> None:
+        super().__init__()
+        side = int(config.max_raw_tokens**0.5)
+        self.pooled = (min(grid[0], side), min(grid[1], side))
+        self.proj = nn.Conv2d(in_channels, config.dim, kernel_size=1)
+        self.pos = nn.Parameter(torch.randn(self.pooled[0] * self.pooled[1], config.dim) * 0.02)
+
+    def forward(self, features: torch.Tensor) -> VisualOutput:
+        x = F.adaptive_avg_pool2d(self.proj(features), self.pooled)
+        return VisualOutput(tokens=x.flatten(2).transpose(1, 2) + self.pos)
+
+
+def _act(config: PolicyConfig) -> ACT:
+    return ACT(
+        config.dim,
+        config.chunk,
+        config.encoder_layers,
+        config.decoder_layers,
+        config.heads,
+        config.feedforward,
+        config.dropout,
+        config.latent_dim,
+        config.cvae_layers,
+    )
+
+
+class ACTPolicyModel(nn.Module):
+    """One visual module + ACT; ``loss`` is eq. 9."""
+
+    def __init__(self, config: PolicyConfig, in_channels: int, grid: tuple[int, int]) -> None:
+        super().__init__()
+        self.config = config
+        if config.method in ("microhookact", "microhookact_noadapt"):
+            adaptive = config.method == "microhookact"
+            self.visual: nn.Module = MicroHookVisual(config, in_channels, grid, adaptive)
+        else:
+            self.visual = RawVisual(config, in_channels, grid)
+        self.act = _act(config)
+
+    def forward(
+        self,
+        features: torch.Tensor,
+        actions: torch.Tensor | None = None,
+        mask: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, VisualOutput, torch.Tensor | None, torch.Tensor | None]:
+        visual = self.visual(features)
+        chunk, mu, logvar = self.act(visual.tokens, actions, mask)
+        return chunk, visual, mu, logvar
+
+    def loss(
+        self,
+        features: torch.Tensor,
+        actions: torch.Tensor,
+        mask: torch.Tensor,
+        progress: torch.Tensor,
+        stage: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """Eq. 9 on a batch of normalised chunks; returns (loss, its parts)."""
+        chunk, visual, mu, logvar = self(features, actions, mask)
+        valid = mask[..., None].to(chunk.dtype)
+        l1 = (torch.abs(chunk - actions) * valid).sum() / (valid.sum() * actions.shape[-1]).clamp(
+            min=1
+        )
+        kl = kl_divergence(mu, logvar)
+        total = l1 + self.config.beta_kl * kl
+        parts = {"l1": float(l1), "kl": float(kl)}
+        if visual.progress is not None:
+            l2 = F.mse_loss(visual.progress, progress)
+            total = total + self.config.gamma_progress * l2
+            parts["progress"] = float(l2)
+        parts["loss"] = float(total)
+        return total, parts
+
+
+class HLFModel(nn.Module):
+    """Hierarchical baseline: a stage selector and one raw-feature ACT per stage."""
+
+    def __init__(self, config: PolicyConfig, in_channels: int, grid: tuple[int, int]) -> None:
+        super().__init__()
+        self.config = config
+        self.stages = nn.ModuleList(
+            ACTPolicyModel(config.replace(method="dinov3act"), in_channels, grid)
+            for _ in range(N_STAGES)
+        )
+        self.selector = nn.Sequential(
+            nn.Conv2d(in_channels, config.dim, kernel_size=1),
+            nn.ReLU(),
+            nn.AdaptiveAvgPool2d(4),
+            nn.Flatten(),
+            nn.Linear(config.dim * 16, config.dim),
+            nn.ReLU(),
+            nn.Linear(config.dim, N_STAGES),
+        )
+
+    def forward(
+        self, features: torch.Tensor, stage: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(chunk (B, k, 3) of each sample's ``stage`` policy, stage logits (B, 3))."""
+        logits = self.selector(features)
+        chunk = features.new_zeros(features.shape[0], self.config.chunk, 3)
+        for s, policy in enumerate(self.stages):
+            rows = stage == s
+            if rows.any():
+                chunk[rows] = policy(features[rows])[0]
+        return chunk, logits
+
+    def loss(
+        self,
+        features: torch.Tensor,
+        actions: torch.Tensor,
+        mask: torch.Tensor,
+        progress: torch.Tensor,
+        stage: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """Each stage policy's eq. 9 loss on its own samples, plus the selector's CE."""
+        if stage is None:
+            raise ValueError("HLF needs the stage labels of the batch")
+        ce = F.cross_entropy(self.selector(features), stage)
+        total = ce
+        parts = {"selector_ce": float(ce)}
+        for s, policy in enumerate(self.stages):
+            rows = stage == s
+            if rows.any():
+                loss, _ = policy.loss(features[rows], actions[rows], mask[rows], progress[rows])
+                total = total + loss * rows.float().mean()
+        parts["loss"] = float(total)
+        return total, parts
+
+
+def build_model(config: PolicyConfig, in_channels: int, grid: tuple[int, int]) -> nn.Module:
+    """The model of ``config.method`` for a backbone with this channel count and grid."""
+    if config.method == "hlf":
+        return HLFModel(config, in_channels, grid)
+    return ACTPolicyModel(config, in_channels, grid)
