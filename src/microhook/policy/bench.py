@@ -75,6 +75,8 @@ def bench_features(
                     "runs": len(times),
                     "median_s": round(median, 5),
                     "images_per_s": round(size / median, 2),
+                    # fastest run: the least disturbed by other processes
+                    "best_images_per_s": round(size / min(times), 2),
                 }
             )
     return {
