@@ -10,6 +10,7 @@ directory are sorted by file name; after failed episodes are dropped, the last
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -167,6 +168,34 @@ class EpisodeDataset(Dataset[dict[str, torch.Tensor]]):
             "episode": torch.tensor(e),
             "frame": torch.tensor(t),
         }
+
+    def frame(self, i: int) -> np.ndarray:
+        """The (H, W, 3) uint8 image of sample ``i`` (no targets, no tensor)."""
+        e, t = (int(v) for v in self._index[i])
+        return self._reader(e)[t]
+
+    def targets(self) -> dict[str, np.ndarray]:
+        """Every sample's targets stacked in sample order (no images are read)."""
+        rows = [(self._targets[e], t) for e, t in self._index]
+        return {
+            "actions": np.stack([tg.chunks[t] for tg, t in rows]).astype(np.float32),
+            "action_mask": np.stack([tg.mask[t] for tg, t in rows]),
+            "progress": np.array([tg.progress[t] for tg, t in rows], dtype=np.float32),
+            "threading": np.array([tg.threading[t] for tg, t in rows], dtype=np.int64),
+            "stage": np.array([tg.stage[t] for tg, t in rows], dtype=np.int64),
+            "episode": self._index[:, 0].copy(),
+            "frame": self._index[:, 1].copy(),
+        }
+
+    def content_hash(self) -> str:
+        """SHA-256 over the split's episode files (names and bytes), for cache keys."""
+        digest = hashlib.sha256(self.split.encode())
+        for path in self.episodes:
+            digest.update(path.name.encode())
+            with open(path, "rb") as f:
+                for block in iter(lambda: f.read(1 << 22), b""):
+                    digest.update(block)
+        return digest.hexdigest()
 
     def valid_actions(self) -> np.ndarray:
         """All unpadded chunk entries of the split, (N, 3) float32 in {C} (um)."""

@@ -164,12 +164,12 @@ class ACTPolicyModel(nn.Module):
         )
         kl = kl_divergence(mu, logvar)
         total = l1 + self.config.beta_kl * kl
-        parts = {"l1": float(l1), "kl": float(kl)}
+        parts = {"l1": l1.item(), "kl": kl.item()}
         if visual.progress is not None:
             l2 = F.mse_loss(visual.progress, progress)
             total = total + self.config.gamma_progress * l2
-            parts["progress"] = float(l2)
-        parts["loss"] = float(total)
+            parts["progress"] = l2.item()
+        parts["loss"] = total.item()
         return total, parts
 
 
@@ -218,13 +218,13 @@ class HLFModel(nn.Module):
             raise ValueError("HLF needs the stage labels of the batch")
         ce = F.cross_entropy(self.selector(features), stage)
         total = ce
-        parts = {"selector_ce": float(ce)}
+        parts = {"selector_ce": ce.item()}
         for s, policy in enumerate(self.stages):
             rows = stage == s
             if rows.any():
                 loss, _ = policy.loss(features[rows], actions[rows], mask[rows], progress[rows])
                 total = total + loss * rows.float().mean()
-        parts["loss"] = float(total)
+        parts["loss"] = total.item()
         return total, parts
 
 

@@ -1,0 +1,306 @@
+"""Training of MicroHookACT and the baselines on demonstration episodes.
+
+One file to read top to bottom: build the frozen backbone, compute (or read from the
+cache) its features for every training frame and every augmented copy, normalise the
+targets with statistics of the training split, then AdamW on eq. 9 with a validation
+loss on the held-out episodes after every epoch. A run directory holds::
+
+    config.json         the PolicyConfig (checked on load)
+    norm_stats.json     action/progress normalisation of the training split
+    last/  best/        model.safetensors + state.pt (optimizer, epoch, history)
+    history.json        per-epoch losses, samples/s, wall time
+    tb/                 TensorBoard logs
+
+Resume is exact: each epoch's sample order, copy choice and dropout come from seeds
+derived from (seed, epoch), and the optimizer state is saved, so resuming after epoch e
+gives the same epoch e+1 as an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from tqdm import tqdm
+
+from microhook.data.augment import AugmentedFrames, AugmentSpec
+from microhook.data.dataset import DatasetConfig, EpisodeDataset, NormStats, compute_norm_stats
+from microhook.data.feature_cache import FeatureCache
+from microhook.policy.backbones import Backbone, build_backbone
+from microhook.policy.configuration_microhook import PolicyConfig
+from microhook.policy.modeling_microhook import build_model
+
+
+class DatasetFrames:
+    """The images of an EpisodeDataset as a feature-cache frames source."""
+
+    def __init__(self, dataset: EpisodeDataset) -> None:
+        self.dataset = dataset
+        self._hash: str | None = None
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def content_hash(self) -> str:
+        if self._hash is None:
+            self._hash = self.dataset.content_hash()
+        return self._hash
+
+    def __getitem__(self, index: int) -> np.ndarray:
+        return self.dataset.frame(index)
+
+
+def backbone_for(config: PolicyConfig) -> Backbone:
+    """The configured backbone (frozen unless ``learnable_backbone``)."""
+    return build_backbone(
+        config.backbone,
+        weights=config.backbone_weights,
+        random_weights=config.random_backbone,
+        block=config.backbone_block,
+        stride=config.backbone_stride,
+        input_size=config.input_size,
+        learnable=config.learnable_backbone,
+        seed=config.seed,
+    )
+
+
+def cached_features(
+    backbone: Backbone,
+    dataset: EpisodeDataset,
+    copies: int,
+    seed: int,
+    cache: FeatureCache,
+    progress: bool = True,
+) -> list[np.ndarray]:
+    """Features of the clean frames and of ``copies`` augmented copies (memory-mapped)."""
+    clean = DatasetFrames(dataset)
+    sources: list[Any] = [clean]
+    sources += [AugmentedFrames(clean, AugmentSpec(), c, seed) for c in range(1, copies + 1)]
+    out = []
+    for source in sources:
+        extra = source.key_extra() if isinstance(source, AugmentedFrames) else {"augment": None}
+        out.append(cache.get_or_compute(backbone, source, extra, progress=progress))
+    return out
+
+
+@dataclass
+class Batch:
+    features: torch.Tensor
+    actions: torch.Tensor
+    mask: torch.Tensor
+    progress: torch.Tensor
+    stage: torch.Tensor
+
+
+def make_batch(
+    features: list[np.ndarray],
+    targets: dict[str, np.ndarray],
+    stats: NormStats,
+    rows: np.ndarray,
+    copies: np.ndarray,
+) -> Batch:
+    """Gather rows (each from its feature copy) and normalise the action chunks."""
+    order = np.argsort(rows)  # memory maps read fastest in file order
+    rows, copies = rows[order], copies[order]
+    feats = np.empty((len(rows), *features[0].shape[1:]), dtype=np.float32)
+    for c in np.unique(copies):
+        pick = copies == c
+        feats[pick] = features[c][rows[pick]]
+    return Batch(
+        features=torch.from_numpy(feats),
+        actions=torch.from_numpy(stats.normalize_actions(targets["actions"][rows])),
+        mask=torch.from_numpy(targets["action_mask"][rows]),
+        progress=torch.from_numpy(targets["progress"][rows]),
+        stage=torch.from_numpy(targets["stage"][rows]),
+    )
+
+
+def _save_checkpoint(directory: Path, model: torch.nn.Module, state: dict[str, Any]) -> None:
+    """Write model + training state into ``directory`` atomically (temp dir, rename)."""
+    tmp = directory.with_name(f".{directory.name}.tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, tmp / "model.safetensors")
+    torch.save(state, tmp / "state.pt")
+    old = directory.with_name(f".{directory.name}.old")
+    if directory.exists():
+        directory.rename(old)
+    tmp.rename(directory)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+def _write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+@dataclass
+class TrainResult:
+    run: Path
+    history: list[dict[str, float]]
+    feature_seconds: float
+    train_seconds: float
+
+    @property
+    def final(self) -> dict[str, float]:
+        return self.history[-1] if self.history else {}
+
+
+def evaluate_loss(
+    model: torch.nn.Module,
+    features: np.ndarray,
+    targets: dict[str, np.ndarray],
+    stats: NormStats,
+    batch_size: int,
+) -> dict[str, float]:
+    """Mean loss parts over a split (clean features, model in eval mode, fixed seed)."""
+    model.eval()
+    torch.manual_seed(0)
+    totals: dict[str, float] = {}
+    count = 0
+    with torch.no_grad():
+        for start in range(0, len(features), batch_size):
+            rows = np.arange(start, min(start + batch_size, len(features)))
+            b = make_batch([features], targets, stats, rows, np.zeros_like(rows))
+            _, parts = model.loss(b.features, b.actions, b.mask, b.progress, b.stage)
+            for key, value in parts.items():
+                totals[key] = totals.get(key, 0.0) + value * len(rows)
+            count += len(rows)
+    return {key: value / count for key, value in totals.items()}
+
+
+def train(
+    config: PolicyConfig,
+    data: Path,
+    run: Path,
+    *,
+    resume: bool = False,
+    cache: FeatureCache | None = None,
+    progress: bool = True,
+    max_epochs: int | None = None,
+    val_episodes: int = 5,
+) -> TrainResult:
+    """Train ``config`` on the episodes in ``data`` into the run directory ``run``.
+
+    ``max_epochs`` stops early (for tests and interrupted runs); ``resume`` continues
+    from ``run/last`` with the saved config, which must equal ``config``. The last
+    ``val_episodes`` episodes by file name are the validation split (the paper: 5).
+    """
+    run = Path(run)
+    run.mkdir(parents=True, exist_ok=True)
+    config_path = run / "config.json"
+    if resume:
+        saved = PolicyConfig.load(config_path)
+        if saved != config:
+            raise ValueError(f"{config_path}: the run was started with another config")
+    _write_text(config_path, config.to_json())
+    cache = cache or FeatureCache()
+    torch.manual_seed(config.seed)
+
+    dataset_config = DatasetConfig(chunk=config.chunk, rho=config.rho_um, val_episodes=val_episodes)
+    train_set = EpisodeDataset(data, "train", dataset_config)
+    val_set = EpisodeDataset(data, "val", dataset_config)
+    stats = compute_norm_stats(train_set)
+    stats.save(run / "norm_stats.json")
+    train_targets, val_targets = train_set.targets(), val_set.targets()
+
+    backbone = backbone_for(config)
+    _write_text(run / "backbone.json", json.dumps(backbone.describe(), indent=2))
+    start = time.perf_counter()
+    train_features = cached_features(
+        backbone, train_set, config.augment_copies, config.seed, cache, progress
+    )
+    val_features = cached_features(backbone, val_set, 0, config.seed, cache, progress)[0]
+    feature_seconds = time.perf_counter() - start
+    train_set.close()
+    val_set.close()
+
+    model = build_model(config, backbone.out_channels, backbone.grid_size())
+    optimizer = torch.optim.AdamW(
+        model.parameters(), lr=config.lr, weight_decay=config.weight_decay
+    )
+    history: list[dict[str, float]] = []
+    first_epoch = 0
+    best = float("inf")
+    if resume and (run / "last").exists():
+        model.load_state_dict(load_file(run / "last" / "model.safetensors"))
+        state = torch.load(run / "last" / "state.pt", weights_only=False)
+        optimizer.load_state_dict(state["optimizer"])
+        history, first_epoch, best = state["history"], state["epoch"] + 1, state["best"]
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(str(run / "tb"))
+    n = len(train_targets["progress"])
+    steps_per_epoch = (n + config.batch_size - 1) // config.batch_size
+    last_epoch = config.epochs if max_epochs is None else min(config.epochs, max_epochs)
+    train_start = time.perf_counter()
+    for epoch in range(first_epoch, last_epoch):
+        epoch_start = time.perf_counter()
+        model.train()
+        rng = np.random.default_rng([config.seed, epoch])
+        torch.manual_seed(config.seed * 100_003 + epoch)
+        order = rng.permutation(n)
+        copies = rng.integers(0, len(train_features), size=n)
+        sums: dict[str, float] = {}
+        bar = tqdm(
+            range(steps_per_epoch),
+            desc=f"epoch {epoch + 1}/{config.epochs}",
+            unit="step",
+            disable=not progress,
+        )
+        for step in bar:
+            rows = order[step * config.batch_size : (step + 1) * config.batch_size]
+            b = make_batch(train_features, train_targets, stats, rows, copies[rows])
+            loss, parts = model.loss(b.features, b.actions, b.mask, b.progress, b.stage)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+            optimizer.step()
+            for key, value in parts.items():
+                sums[key] = sums.get(key, 0.0) + value
+            rate = (step + 1) * config.batch_size / (time.perf_counter() - epoch_start)
+            bar.set_postfix(loss=f"{parts['loss']:.3f}", samples_s=f"{rate:.0f}")
+            writer.add_scalar("train/step_loss", parts["loss"], epoch * steps_per_epoch + step)
+        train_parts = {f"train_{k}": v / steps_per_epoch for k, v in sums.items()}
+        val_parts = {
+            f"val_{k}": v
+            for k, v in evaluate_loss(
+                model, val_features, val_targets, stats, config.batch_size
+            ).items()
+        }
+        seconds = time.perf_counter() - epoch_start
+        record = {
+            "epoch": epoch + 1,
+            **train_parts,
+            **val_parts,
+            "epoch_seconds": seconds,
+            "samples_per_s": n / seconds,
+        }
+        history.append(record)
+        for key, value in record.items():
+            writer.add_scalar(f"epoch/{key}", value, epoch + 1)
+        state = {
+            "optimizer": optimizer.state_dict(),
+            "epoch": epoch,
+            "history": history,
+            "best": min(best, record["val_loss"]),
+        }
+        if record["val_loss"] < best:
+            best = record["val_loss"]
+            _save_checkpoint(run / "best", model, state)
+        _save_checkpoint(run / "last", model, state)
+        _write_text(run / "history.json", json.dumps(history, indent=2))
+    writer.close()
+    return TrainResult(run, history, feature_seconds, time.perf_counter() - train_start)

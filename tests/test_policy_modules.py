@@ -1,0 +1,129 @@
+"""MicroHookACT's modules, each against a direct re-computation of the paper's equations."""
+
+import math
+
+import pytest
+import torch
+
+from microhook.policy.acgl import ACGL, centred_crop, modulation_weights
+from microhook.policy.act import ACT, kl_divergence
+from microhook.policy.attention import ObjectAttention, attention_centroid
+from microhook.policy.configuration_microhook import PolicyConfig
+from microhook.policy.modeling_microhook import build_model
+
+SMALL = PolicyConfig(dim=32, heads=4, feedforward=64, latent_dim=8, dropout=0.0, local_size=5)
+
+
+def test_object_attention_matches_equations_2_to_4():
+    torch.manual_seed(0)
+    module = ObjectAttention(dim=16, iterations=3)
+    tokens = torch.randn(2, 12, 16)
+    attn, slot = module(tokens)
+    # Direct re-computation of eq. 2-4.
+    x = module.norm_inputs(tokens)
+    k, v = module.to_k(x), module.to_v(x)
+    s = module.slot.expand(2, -1)
+    for _ in range(3):
+        q = module.to_q(module.norm_slot(s))
+        a = torch.sigmoid((q[:, None, :] * k).sum(-1) / math.sqrt(16))  # eq. 2
+        u = (a[..., None] * v).sum(1) / a.sum(1, keepdim=True)  # eq. 3
+        s = s + module.mlp(module.gru(u, s))  # eq. 4
+    torch.testing.assert_close(attn, a, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(slot, s, rtol=1e-4, atol=1e-5)
+    assert attn.shape == (2, 12) and ((attn > 0) & (attn < 1)).all()
+
+
+def test_centroid_of_hand_made_maps():
+    maps = torch.zeros(2, 4, 5)
+    maps[0, 1, 3] = 1.0  # one cell: its centre
+    maps[1, 0, 0] = maps[1, 3, 4] = 1.0  # two opposite corners: the middle
+    c = attention_centroid(maps.view(2, -1), 4, 5)
+    torch.testing.assert_close(c[0], torch.tensor([3.5, 1.5]))
+    torch.testing.assert_close(c[1], torch.tensor([2.5, 2.0]))
+
+
+def test_crop_centred_on_a_cell_is_an_integer_crop():
+    f = torch.arange(2 * 6 * 6, dtype=torch.float32).view(1, 2, 6, 6)
+    crop = centred_crop(f, torch.tensor([[2.5, 3.5]]), 3)  # cell (row 3, col 2)
+    torch.testing.assert_close(crop, f[:, :, 2:5, 1:4])
+
+
+def test_crop_at_the_border_is_zero_padded():
+    f = torch.ones(1, 1, 6, 6)
+    crop = centred_crop(f, torch.tensor([[0.5, 0.5]]), 5)  # corner cell
+    assert crop[0, 0, :2].abs().max() < 1e-5 and crop[0, 0, :, :2].abs().max() < 1e-5
+    torch.testing.assert_close(crop[0, 0, 2:, 2:], torch.ones(3, 3), atol=1e-5, rtol=0)
+
+
+def test_acgl_token_counts():
+    acgl = ACGL(dim=8, grid=(16, 16), pool=8, local=11)
+    coarse, fine = acgl(torch.randn(3, 8, 16, 16), torch.full((3, 2), 8.0))
+    assert coarse.shape == (3, 64, 8) and fine.shape == (3, 121, 8)
+
+
+def test_modulation_weights_at_delta_are_one_half():
+    w_g, w_l = modulation_weights(torch.tensor([-1.5, -3.0, 0.0]), delta=-1.5, tau=0.2)
+    torch.testing.assert_close(w_g[0], torch.tensor(0.5))
+    torch.testing.assert_close(w_l[0], torch.tensor(0.5))
+    assert w_l[1] < 0.01 and w_l[2] > 0.99
+    torch.testing.assert_close(w_g + w_l, torch.ones(3))
+
+
+def test_act_shapes_and_kl():
+    act = ACT(32, 10, 2, 1, 4, 64, 0.0, 8, 1)
+    visual = torch.randn(2, 20, 32)
+    chunk, mu, logvar = act(visual, torch.randn(2, 10, 3), torch.ones(2, 10, dtype=torch.bool))
+    assert chunk.shape == (2, 10, 3) and mu.shape == (2, 8)
+    chunk, mu, logvar = act(visual)
+    assert mu is None and chunk.shape == (2, 10, 3)
+    assert float(kl_divergence(torch.zeros(1, 8), torch.zeros(1, 8))) == 0.0
+
+
+@pytest.mark.parametrize(
+    "method", ["microhookact", "microhookact_noadapt", "dinov3act", "microact3d", "hlf"]
+)
+def test_every_method_gives_a_chunk_and_a_finite_loss(method):
+    torch.manual_seed(0)
+    model = build_model(SMALL.replace(method=method), in_channels=24, grid=(16, 16))
+    feats = torch.randn(4, 24, 16, 16)
+    actions = torch.randn(4, 10, 3)
+    mask = torch.ones(4, 10, dtype=torch.bool)
+    mask[0, 5:] = False
+    loss, parts = model.loss(feats, actions, mask, torch.randn(4), torch.tensor([0, 1, 2, 2]))
+    assert torch.isfinite(loss) and parts["loss"] > 0
+    loss.backward()
+
+
+def test_gradients_reach_slot_and_attention_through_the_action_loss_alone():
+    torch.manual_seed(0)
+    config = SMALL.replace(beta_kl=0.0, gamma_progress=0.0)
+    model = build_model(config, in_channels=24, grid=(16, 16))
+    feats = torch.randn(4, 24, 16, 16)
+    loss, _ = model.loss(
+        feats, torch.randn(4, 10, 3), torch.ones(4, 10, dtype=torch.bool), torch.zeros(4)
+    )
+    loss.backward()
+    attention = model.visual.attention
+    for param in (attention.slot, attention.to_q.weight, attention.to_k.weight):
+        assert param.grad is not None and param.grad.abs().sum() > 0
+    # The progress head gets nothing from the action loss (the weights use p detached).
+    head = model.visual.progress.mlp[0].weight
+    assert head.grad is None or head.grad.abs().sum() == 0
+
+
+def test_policy_overfits_a_tiny_batch():
+    torch.manual_seed(0)
+    model = build_model(SMALL, in_channels=24, grid=(16, 16))
+    feats = torch.randn(8, 24, 16, 16)
+    actions = torch.randn(8, 10, 3)
+    mask = torch.ones(8, 10, dtype=torch.bool)
+    progress = torch.randn(8)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    first = None
+    for _ in range(300):
+        loss, parts = model.loss(feats, actions, mask, progress)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        first = first or parts["loss"]
+    assert parts["loss"] < first / 10
