@@ -1,4 +1,5 @@
-"""The :class:`Backbone` contract shared by every feature extractor, and the weight cache.
+"""The :class:`Backbone` contract shared by every feature extractor, checkpoint reading
+(with errors that name the expected file and layouts), and the cache location.
 
 A backbone owns its own input handling (resize to its input size, normalisation) so that
 every caller (policy, feature cache, benchmark) can feed it raw camera frames.
@@ -13,6 +14,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import safetensors.torch
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -53,6 +55,43 @@ def seeded_init(seed: int) -> Iterator[None]:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         yield
+
+
+def read_state_dict(path: Path, what: str, formats: str) -> dict[str, torch.Tensor]:
+    """A flat tensor dict from a .safetensors or torch file, or an error naming the format."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{what}: no checkpoint file at {path}; expected {formats}")
+    try:
+        if path.suffix == ".safetensors":
+            state = safetensors.torch.load_file(str(path))
+        else:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:
+        raise ValueError(
+            f"{what}: cannot read {path} as a checkpoint ({type(err).__name__}); expected {formats}"
+        ) from err
+    for wrapper in ("state_dict", "model"):
+        if isinstance(state, dict) and isinstance(state.get(wrapper), dict):
+            state = state[wrapper]
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ValueError(f"{what}: {path} holds no tensor state dict; expected {formats}")
+    return state
+
+
+def load_checked(
+    model: nn.Module, state: dict[str, torch.Tensor], path: Path, what: str, formats: str
+) -> None:
+    """Load strictly; on any mismatch say which keys differ and what was expected."""
+    try:
+        result = model.load_state_dict(state, strict=False)
+    except RuntimeError as err:
+        raise ValueError(f"{what}: {path} does not fit ({err}); expected {formats}") from err
+    if result.missing_keys or result.unexpected_keys:
+        raise ValueError(
+            f"{what}: {path} does not match the model (missing keys "
+            f"{result.missing_keys[:4]}, unexpected keys {result.unexpected_keys[:4]}); "
+            f"expected {formats}"
+        )
 
 
 class Backbone(nn.Module):

@@ -11,8 +11,13 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from microhook.policy.backbones.base import Backbone, file_sha256, seeded_init
-from microhook.policy.backbones.vit import load_checked, read_state_dict
+from microhook.policy.backbones.base import (
+    Backbone,
+    file_sha256,
+    load_checked,
+    read_state_dict,
+    seeded_init,
+)
 
 RESNET18_FORMATS = (
     "a torchvision ResNet-18 state dict (.pth or .safetensors), e.g. torchvision's "

@@ -27,7 +27,14 @@ from timm.models import eva as timm_eva
 from timm.models import vision_transformer as timm_vit
 from torch import nn
 
-from microhook.policy.backbones.base import Backbone, cache_dir, file_sha256, seeded_init
+from microhook.policy.backbones.base import (
+    Backbone,
+    cache_dir,
+    file_sha256,
+    load_checked,
+    read_state_dict,
+    seeded_init,
+)
 
 VIT_BLOCK_CONVENTION = (
     "0-based index of the transformer block whose output tokens are returned, passed "
@@ -212,43 +219,6 @@ class ViTBackbone(Backbone):
 
 
 # --------------------------------------------------------------------------- checkpoints
-
-
-def read_state_dict(path: Path, what: str, formats: str) -> dict[str, torch.Tensor]:
-    """A flat tensor dict from a .safetensors or torch file, or an error naming the format."""
-    if not path.is_file():
-        raise FileNotFoundError(f"{what}: no checkpoint file at {path}; expected {formats}")
-    try:
-        if path.suffix == ".safetensors":
-            state = safetensors.torch.load_file(str(path))
-        else:
-            state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:
-        raise ValueError(
-            f"{what}: cannot read {path} as a checkpoint ({type(err).__name__}); expected {formats}"
-        ) from err
-    for wrapper in ("state_dict", "model"):
-        if isinstance(state, dict) and isinstance(state.get(wrapper), dict):
-            state = state[wrapper]
-    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise ValueError(f"{what}: {path} holds no tensor state dict; expected {formats}")
-    return state
-
-
-def load_checked(
-    model: nn.Module, state: dict[str, torch.Tensor], path: Path, what: str, formats: str
-) -> None:
-    """Load strictly; on any mismatch say which keys differ and what was expected."""
-    try:
-        result = model.load_state_dict(state, strict=False)
-    except RuntimeError as err:
-        raise ValueError(f"{what}: {path} does not fit ({err}); expected {formats}") from err
-    if result.missing_keys or result.unexpected_keys:
-        raise ValueError(
-            f"{what}: {path} does not match the model (missing keys "
-            f"{result.missing_keys[:4]}, unexpected keys {result.unexpected_keys[:4]}); "
-            f"expected {formats}"
-        )
 
 
 def _hf_dinov3_to_meta(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
