@@ -8,6 +8,9 @@ import sys
 SUBCOMMANDS: list[str] = [
     "microhook.sim.cli",
     "microhook.demo.cli",
+    "microhook.demo.teleop_cli",
+    "microhook.robot.cli",
+    "microhook.data.cli",
     "microhook.reproduce",
     "microhook.bench",
 ]
