@@ -149,7 +149,7 @@ def _summary_text(info: dict[str, Any], root: Path) -> str:
     )
 
 
-def _plot_samples(fig: Any, cell: Any, loaded: list[tuple[Path, Episode]], count: int) -> list:
+def _plot_samples(fig: Any, cell: Any, loaded: list[tuple[Path, Episode]], count: int) -> list[str]:
     picks = sorted({int(i) for i in np.linspace(0, len(loaded) - 1, min(count, len(loaded)))})
     grid = cell.subgridspec(len(picks), 3, wspace=0.05, hspace=0.25)
     sampled = []
