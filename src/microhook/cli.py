@@ -8,6 +8,7 @@ import sys
 SUBCOMMANDS: list[str] = [
     "microhook.sim.cli",
     "microhook.demo.cli",
+    "microhook.train.cli",
     "microhook.demo.teleop_cli",
     "microhook.robot.cli",
     "microhook.data.cli",

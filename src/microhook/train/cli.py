@@ -1,0 +1,66 @@
+"""``microhook train``: train a policy preset (or a baseline) on a directory of episodes."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+from microhook.policy.configuration_microhook import PRESETS, PolicyConfig, preset
+
+
+def parse_overrides(config: PolicyConfig, pairs: list[str]) -> PolicyConfig:
+    """Apply ``key=value`` overrides (JSON values, or plain strings) to a config."""
+    fields = {f.name: f for f in dataclasses.fields(config)}
+    changes: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep or key not in fields:
+            raise ValueError(f"--set {pair!r}: expected KEY=VALUE with KEY one of {sorted(fields)}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        current = getattr(config, key)
+        if current is not None and not isinstance(value, type(current)):
+            if isinstance(current, float) and isinstance(value, int):
+                value = float(value)
+            else:
+                raise ValueError(f"--set {key}: expected a {type(current).__name__}, got {raw!r}")
+        changes[key] = value
+    return config.replace(**changes)
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("train", help="train a policy on demonstration episodes")
+    parser.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
+    parser.add_argument(
+        "--method",
+        default="microhookact",
+        choices=["microhookact", "microhookact_noadapt", "dinov3act", "microact3d", "hlf"],
+    )
+    parser.add_argument("--data", type=Path, required=True, help="directory of episodes")
+    parser.add_argument("--out", type=Path, required=True, help="run directory")
+    parser.add_argument("--resume", action="store_true", help="continue run/last exactly")
+    parser.add_argument("--val-episodes", type=int, default=5, help="held-out episodes")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field"
+    )
+    parser.set_defaults(func=_train)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from microhook.train.trainer import train
+
+    config = parse_overrides(preset(args.preset).replace(method=args.method), args.set)
+    result = train(config, args.data, args.out, resume=args.resume, val_episodes=args.val_episodes)
+    final = result.final
+    print(
+        f"trained {config.method} ({config.preset}) in {result.train_seconds:.0f} s "
+        f"(+{result.feature_seconds:.0f} s features): "
+        f"train loss {final.get('train_loss', float('nan')):.4f}, "
+        f"val loss {final.get('val_loss', float('nan')):.4f}; run in {args.out}"
+    )
+    return 0
