@@ -136,12 +136,13 @@ def _run_job(job: tuple[str, int]) -> dict[str, Any]:
 def evaluate(
     spec: ControllerSpec,
     protocol: str = "paper",
-    config: RolloutConfig = RolloutConfig(),
+    config: RolloutConfig | None = None,
     workers: int | None = None,
     progress: bool = True,
     jobs: list[tuple[str, int]] | None = None,
 ) -> list[dict[str, Any]]:
     """Run every rollout of ``protocol`` (or ``jobs``), in parallel over the cores."""
+    config = config or RolloutConfig()
     jobs = jobs if jobs is not None else protocol_jobs(protocol)
     workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
     context = mp.get_context("spawn")
