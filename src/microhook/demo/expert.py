@@ -116,14 +116,18 @@ class ScriptedExpert:
         self._loop_noise = rho * self._loop_noise + innovation * self.rng.normal(0, loop_std, 2)
         tip_xy = (self.R_CR @ info["tip_R"])[:2] + self._tip_noise
         loop_xy = (self.R_CR @ info["loop_R"])[:2] + self._loop_noise
-        defocus = abs(info["tip_defocus_um"]) * (1.0 + c.defocus_judgement_error * self.rng.normal())
+        defocus = abs(info["tip_defocus_um"]) * (
+            1.0 + c.defocus_judgement_error * self.rng.normal()
+        )
         return {
             "error_xy": loop_xy + np.array([0.0, c.aim_offset_um]) - tip_xy,
             "defocus": abs(defocus),
             "deflected": float(np.linalg.norm(info["deflection_R"])) > c.deflection_cue_um,
         }
 
-    def _key_steps(self, error: np.ndarray, tolerance: float, fine_only: bool = False) -> np.ndarray:
+    def _key_steps(
+        self, error: np.ndarray, tolerance: float, fine_only: bool = False
+    ) -> np.ndarray:
         """In-plane key presses for each axis: fixed increments, sometimes one too many."""
         c = self.config
         move = np.zeros(2)
