@@ -1,12 +1,17 @@
 """``microhook reproduce``: the README's main job, as resumable stages in one directory.
 
 Stages run in order; each writes its outputs and then a ``.done`` marker in
-``OUT/stages/``, so a rerun skips finished stages (``--redo STAGE`` forces one). The
-stages present so far:
+``OUT/stages/``, so a rerun skips finished stages (``--redo STAGE`` forces one; training
+also resumes inside a stage from its last epoch):
 
 * ``preview``: a contact sheet of the five setups through focus (``setups.png``) and an
   expert rollout video on the Standard setup (``rollout.mp4``);
-* ``collect``: the paper's 65 scripted-expert demonstrations (60 train + 5 val).
+* ``collect``: the paper's 65 scripted-expert demonstrations (60 train + 5 val);
+* ``train``: MicroHookACT (``--all-methods``: and the four baselines) on the preset;
+* ``evaluate``: closed-loop rollouts of every trained method on the paper protocol
+  (``--extended``: also 50 per setup), the evaluation needle, fixed seeds;
+* ``report``: ``report.md`` with Table I (and II with ``--all-methods``) beside the
+  paper's numbers, the figures as PNG and ``results.json``.
 """
 
 from __future__ import annotations
@@ -18,10 +23,11 @@ from collections.abc import Callable
 from pathlib import Path
 
 import cv2
-import numpy as np
 
 from microhook.demo.collect import collect, command_to_camera
 from microhook.demo.expert import ExpertConfig, ScriptedExpert
+from microhook.files import write_json_atomic
+from microhook.policy.configuration_microhook import CNN_BACKBONE, PRESETS, PolicyConfig, preset
 from microhook.sim.config import BUILTIN_SETUPS
 from microhook.sim.env import HookingEnv
 from microhook.sim.show import contact_sheet
@@ -66,9 +72,78 @@ def _stage_collect(out: Path, args: argparse.Namespace) -> dict[str, object]:
     return report.as_dict()
 
 
+BASELINES = ["microhookact_noadapt", "dinov3act", "microact3d", "hlf"]
+
+
+def methods(args: argparse.Namespace) -> list[str]:
+    return ["microhookact", *BASELINES] if args.all_methods else ["microhookact"]
+
+
+def method_config(method: str, preset_name: str) -> PolicyConfig:
+    """The preset with the method. MicroACT-3D takes the preset's CNN backbone, and
+    ``microhookact_cnn`` (MicroHookACT on that CNN) is trained for Table II only."""
+    if method == "microhookact_cnn":
+        return preset(preset_name).replace(method="microhookact", **CNN_BACKBONE[preset_name])
+    config = preset(preset_name).replace(method=method)
+    if method == "microact3d":
+        config = config.replace(**CNN_BACKBONE[preset_name])
+    return config
+
+
+def _stage_train(out: Path, args: argparse.Namespace) -> dict[str, object]:
+    from microhook.train.trainer import train
+
+    summary: dict[str, object] = {}
+    trained = [*methods(args), "microhookact_cnn"] if args.all_methods else methods(args)
+    for method in trained:
+        run = out / "runs" / method
+        config = method_config(method, args.preset)
+        resume = (run / "last").exists()
+        result = train(config, out / "demos", run, resume=resume)
+        summary[method] = {
+            "run": str(run.relative_to(out)),
+            "feature_seconds": result.feature_seconds,
+            "train_seconds": result.train_seconds,
+            "final": result.final,
+        }
+    return summary
+
+
+def _stage_evaluate(out: Path, args: argparse.Namespace) -> dict[str, object]:
+    from microhook.evaluate.runner import ControllerSpec, evaluate, summarise
+
+    protocols = ["paper", "extended"] if args.extended else ["paper"]
+    results_dir = out / "results"
+    results_dir.mkdir(exist_ok=True)
+    summary: dict[str, object] = {}
+    specs = {m: ControllerSpec("policy", str(out / "runs" / m)) for m in methods(args)}
+    specs["expert"] = ControllerSpec("expert")
+    for protocol in protocols:
+        for name, spec in specs.items():
+            path = results_dir / f"{name}_{protocol}.json"
+            if path.exists():
+                rollouts = json.loads(path.read_text())
+            else:
+                start = time.perf_counter()
+                rollouts = evaluate(spec, protocol)
+                write_json_atomic(path, rollouts)
+                print(f"[evaluate] {name} {protocol}: {time.perf_counter() - start:.0f} s")
+            summary[f"{name}/{protocol}"] = summarise(rollouts)
+    return summary
+
+
+def _stage_report(out: Path, args: argparse.Namespace) -> dict[str, object]:
+    from microhook.evaluate.figures import write_report
+
+    return write_report(out, methods(args), args)
+
+
 STAGES: dict[str, Callable[[Path, argparse.Namespace], dict[str, object]]] = {
     "preview": _stage_preview,
     "collect": _stage_collect,
+    "train": _stage_train,
+    "evaluate": _stage_evaluate,
+    "report": _stage_report,
 }
 
 
@@ -77,6 +152,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", type=Path, default=Path("out"), help="output directory")
     parser.add_argument("--episodes", type=int, default=65, help="demonstrations to collect")
     parser.add_argument("--seed", type=int, default=0, help="seed of the preview scene")
+    parser.add_argument("--preset", default="cpu", choices=sorted(PRESETS), help="policy preset")
+    parser.add_argument(
+        "--all-methods", action="store_true", help="also the four baselines and Table II"
+    )
+    parser.add_argument("--extended", action="store_true", help="also 50 rollouts per setup")
     parser.add_argument(
         "--stages", nargs="+", choices=list(STAGES), default=list(STAGES), help="stages to run"
     )
@@ -97,14 +177,6 @@ def run(args: argparse.Namespace) -> int:
         start = time.perf_counter()
         result = STAGES[name](out, args)
         result["wall_time_s"] = time.perf_counter() - start
-        tmp = done.with_suffix(".tmp")
-        tmp.write_text(json.dumps(result, indent=2, default=_plain))
-        tmp.replace(done)
+        write_json_atomic(done, result)
         print(f"[{name}] done in {result['wall_time_s']:.0f} s")
     return 0
-
-
-def _plain(value: object) -> object:
-    if isinstance(value, np.generic):
-        return value.item()
-    raise TypeError(f"not JSON serialisable: {type(value)}")

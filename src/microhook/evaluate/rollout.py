@@ -75,6 +75,8 @@ class RolloutResult:
     """Frames, when recorded for a video."""
     calls: list[Any] = field(default_factory=list)
     """Policy outputs, when recorded (attention maps for figures)."""
+    infos: list[dict[str, Any]] = field(default_factory=list)
+    """Ground truth of the frame each policy call saw, when calls are recorded."""
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -108,6 +110,7 @@ def rollout(
         chunk = np.asarray(output.chunk, dtype=float)
         if record_calls:
             result.calls.append(output)
+            result.infos.append(info)
         if getattr(output, "progress", None) is not None:
             result.progress.append(float(output.progress))
             result.w_local.append(float(output.w_local))

@@ -1,0 +1,201 @@
+"""The report stage: measured tables and figures from the runs and rollout results of a
+``microhook reproduce`` directory, written as ``report.md``, ``results.json`` and PNGs.
+
+Table II (attention recall and focality) uses frames from closed-loop MicroHookACT
+rollouts on which the tip is clear (inside the depth of field), the simulator's boxes of
+the tip and the loop as ground truth, and the attention map thresholded at 0.5 after
+bilinear upsampling to the ROI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from microhook.data.episode import episode_paths, read_episode
+from microhook.evaluate.metrics import attention_recall_focality, box_mask
+from microhook.evaluate.report import (
+    PAPER_TABLE_II,
+    aligned_endpoints_figure,
+    rollout_figure,
+    table_one_markdown,
+    table_two_markdown,
+    trajectories_figure,
+)
+from microhook.evaluate.rollout import RolloutConfig, rollout
+from microhook.evaluate.runner import PolicyController, summarise
+from microhook.files import write_json_atomic, write_text_atomic
+from microhook.sim.config import load_setup
+from microhook.sim.optics import depth_of_field_um
+
+TABLE_TWO_FRAMES = 50
+
+
+def attention_metrics(
+    run: Path, frames: int = TABLE_TWO_FRAMES, first_seed: int = 200_000
+) -> dict[str, Any]:
+    """Mean recall/focality over ``frames`` clear-tip frames of closed-loop rollouts."""
+    controller = PolicyController(str(run), "best")
+    half_dof = depth_of_field_um(load_setup("standard").optics) / 2.0
+    recalls, focalities = [], []
+    seed = first_seed
+    while len(recalls) < frames and seed < first_seed + 40:
+        result = rollout(controller, "standard", seed, RolloutConfig(), record_calls=True)
+        clear = [i for i, info in enumerate(result.infos) if abs(info["tip_defocus_um"]) < half_dof]
+        # Spread the chosen frames over the clear part of the rollout.
+        for i in clear[:: max(1, len(clear) // 10)]:
+            call, info = result.calls[i], result.infos[i]
+            size = 384
+            attention = cv2.resize(call.attention, (size, size), interpolation=cv2.INTER_LINEAR)
+            truth = box_mask((size, size), [info["tip_box"], info["loop_box"]])
+            recall, focality = attention_recall_focality(attention, truth)
+            recalls.append(recall)
+            focalities.append(focality)
+            if len(recalls) == frames:
+                break
+        seed += 1
+    return {
+        "recall": float(np.mean(recalls)),
+        "focality": float(np.mean(focalities)),
+        "frames": len(recalls),
+    }
+
+
+def _table_two(out: Path, args: argparse.Namespace) -> dict[str, Any]:
+    rows: dict[str, Any] = {}
+    vit = out / "runs" / "microhookact"
+    rows["DINOv2 ViT-S/14 (frozen; the cpu preset's ViT)"] = {
+        **attention_metrics(vit),
+        "paper": PAPER_TABLE_II["DINOv3-ViT (frozen)"],
+    }
+    cnn = out / "runs" / "microhookact_cnn"
+    if cnn.exists():
+        rows["EfficientNet-Lite0 (frozen; the cpu preset's CNN)"] = {
+            **attention_metrics(cnn),
+            "paper": PAPER_TABLE_II["ResNet-18 (frozen)"],
+        }
+    for name in ("ResNet-18 (learnable)", "DINOv3-ViT (learnable)"):
+        rows[name] = {
+            "paper": PAPER_TABLE_II[name],
+            "note": "not run: training a backbone end to end needs a GPU (no device was "
+            "available to this run); set learnable_backbone=true with the paper preset",
+        }
+    rows["ResNet-18 (frozen)"] = {
+        "paper": PAPER_TABLE_II["ResNet-18 (frozen)"],
+        "note": "not run: no package ships ImageNet ResNet-18 weights; give a local file "
+        "with backbone_weights=PATH",
+    }
+    return rows
+
+
+def write_report(out: Path, methods: list[str], args: argparse.Namespace) -> dict[str, Any]:
+    """Write report.md, results.json and the figures into ``out``; returns the summary."""
+    figures = out / "figures"
+    figures.mkdir(exist_ok=True)
+    results_dir = out / "results"
+    tables: dict[str, Any] = {}
+    rollouts: dict[str, list[dict[str, Any]]] = {}
+    for protocol in ("paper", "extended"):
+        for name in [*methods, "expert"]:
+            path = results_dir / f"{name}_{protocol}.json"
+            if path.exists():
+                rows = json.loads(path.read_text())
+                tables[f"{name}/{protocol}"] = summarise(rows)
+                if protocol == "paper":
+                    rollouts[name] = rows
+    paper_tables = {m: tables[f"{m}/paper"] for m in [*methods, "expert"] if f"{m}/paper" in tables}
+    extended = {
+        m: tables[f"{m}/extended"] for m in [*methods, "expert"] if f"{m}/extended" in tables
+    }
+
+    trajectories_figure(rollouts, figures / "trajectories_C.png")
+    demos = [read_episode(p, images=False) for p in episode_paths(out / "demos")]
+    demo_paths = [ep.position_R @ ep.R_CR.T for ep in demos[:-5]]
+    ours = [np.asarray(r["positions_C"]) for r in rollouts.get("microhookact", [])]
+    aligned_endpoints_figure(demo_paths, ours, figures / "aligned_endpoints.png", "MicroHookACT")
+    controller = PolicyController(str(out / "runs" / "microhookact"), "best")
+    shown = rollout(
+        controller, "standard", 100_000, RolloutConfig(), record_frames=True, record_calls=True
+    )
+    rollout_figure(shown.frames, shown.calls, figures / "rollout_attention_progress.png")
+
+    table_two = _table_two(out, args) if args.all_methods else None
+    runs = {m: json.loads((out / "runs" / m / "history.json").read_text())[-1] for m in methods}
+    results = {
+        "table_I_paper_protocol": paper_tables,
+        "table_I_extended": extended,
+        "table_II": table_two,
+        "final_losses": runs,
+        "machine": {"platform": platform.platform(), "cpus": _cpus()},
+    }
+    write_json_atomic(out / "results.json", results)
+    stages = {
+        p.stem: json.loads(p.read_text()).get("wall_time_s")
+        for p in sorted((out / "stages").glob("*.done"))
+    }
+    lines = [
+        "# MicroHook reproduction report",
+        "",
+        f"Preset `{args.preset}`; every number below was measured by `microhook reproduce` "
+        "in the simulator (the evaluation needle, fixed seeds); the paper's rows are quoted "
+        "for comparison only. The scripted expert is the demonstrator, evaluated as a "
+        "reference with the same protocol.",
+        "",
+        "## Table I: success under the five setups (paper protocol: 10 + 4 x 5 rollouts)",
+        "",
+        table_one_markdown(paper_tables),
+    ]
+    if extended:
+        lines += [
+            "",
+            "## Table I, extended protocol (50 per setup, Wilson 95 % intervals)",
+            "",
+            table_one_markdown(extended, intervals=True),
+        ]
+    lines += ["", "Failure causes (paper protocol):", ""]
+    for name, table in paper_tables.items():
+        lines.append(f"- {name}: {table['overall']['failures'] or 'none'}")
+    if table_two is not None:
+        lines += [
+            "",
+            "## Table II: object attention (recall / focality, threshold 0.5)",
+            "",
+            table_two_markdown(table_two),
+        ]
+    lines += [
+        "",
+        "## Training (final epoch)",
+        "",
+        "| method | train loss | val loss | epochs |",
+        "| --- | --- | --- | --- |",
+    ]
+    for m, h in runs.items():
+        lines.append(f"| {m} | {h['train_loss']:.4f} | {h['val_loss']:.4f} | {h['epoch']} |")
+    lines += [
+        "",
+        "## Figures",
+        "",
+        "- `figures/trajectories_C.png`: trajectories in {C} per method and setup (Fig. 3)",
+        "- `figures/aligned_endpoints.png`: demonstrations and MicroHookACT rollouts, "
+        "endpoints aligned (Fig. 3f)",
+        "- `figures/rollout_attention_progress.png`: attention, ACGL features by PCA, "
+        "progress and modulation weights over one Standard rollout (Fig. 6)",
+        "",
+        "## Wall time per stage (s)",
+        "",
+    ]
+    lines += [f"- {name}: {seconds:.0f}" for name, seconds in stages.items() if seconds]
+    write_text_atomic(out / "report.md", "\n".join(lines) + "\n")
+    return {"report": "report.md", "results": "results.json"}
+
+
+def _cpus() -> int:
+    import os
+
+    return os.cpu_count() or 1
