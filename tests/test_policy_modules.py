@@ -74,7 +74,7 @@ def test_act_shapes_and_kl():
     visual = torch.randn(2, 20, 32)
     chunk, mu, logvar = act(visual, torch.randn(2, 10, 3), torch.ones(2, 10, dtype=torch.bool))
     assert chunk.shape == (2, 10, 3) and mu.shape == (2, 8)
-    chunk, mu, logvar = act(visual)
+    chunk, mu, _logvar = act(visual)
     assert mu is None and chunk.shape == (2, 10, 3)
     assert float(kl_divergence(torch.zeros(1, 8), torch.zeros(1, 8))) == 0.0
 

@@ -98,8 +98,10 @@ def _stage_train(out: Path, args: argparse.Namespace) -> dict[str, object]:
     for method in trained:
         run = out / "runs" / method
         config = method_config(method, args.preset)
+        if args.epochs is not None:
+            config = config.replace(epochs=args.epochs)
         resume = (run / "last").exists()
-        result = train(config, out / "demos", run, resume=resume)
+        result = train(config, out / "demos", run, resume=resume, val_episodes=args.val_episodes)
         summary[method] = {
             "run": str(run.relative_to(out)),
             "feature_seconds": result.feature_seconds,
@@ -110,7 +112,8 @@ def _stage_train(out: Path, args: argparse.Namespace) -> dict[str, object]:
 
 
 def _stage_evaluate(out: Path, args: argparse.Namespace) -> dict[str, object]:
-    from microhook.evaluate.runner import ControllerSpec, evaluate, summarise
+    from microhook.evaluate.rollout import RolloutConfig
+    from microhook.evaluate.runner import ControllerSpec, evaluate, protocol_jobs, summarise
 
     protocols = ["paper", "extended"] if args.extended else ["paper"]
     results_dir = out / "results"
@@ -125,7 +128,10 @@ def _stage_evaluate(out: Path, args: argparse.Namespace) -> dict[str, object]:
                 rollouts = json.loads(path.read_text())
             else:
                 start = time.perf_counter()
-                rollouts = evaluate(spec, protocol)
+                jobs = protocol_jobs(protocol, args.rollouts_per_setup)
+                rollouts = evaluate(
+                    spec, protocol, RolloutConfig(max_cycles=args.max_cycles), jobs=jobs
+                )
                 write_json_atomic(path, rollouts)
                 print(f"[evaluate] {name} {protocol}: {time.perf_counter() - start:.0f} s")
             summary[f"{name}/{protocol}"] = summarise(rollouts)
@@ -157,6 +163,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--all-methods", action="store_true", help="also the four baselines and Table II"
     )
     parser.add_argument("--extended", action="store_true", help="also 50 rollouts per setup")
+    smoke = parser.add_argument_group("smoke runs (smaller than the paper; for tests)")
+    smoke.add_argument("--epochs", type=int, help="override the preset's epochs")
+    smoke.add_argument("--val-episodes", type=int, default=5, help="held-out episodes")
+    smoke.add_argument("--rollouts-per-setup", type=int, help="cap the rollouts of a setup")
+    smoke.add_argument("--max-cycles", type=int, help="cap the rollout length (cycles)")
     parser.add_argument(
         "--stages", nargs="+", choices=list(STAGES), default=list(STAGES), help="stages to run"
     )

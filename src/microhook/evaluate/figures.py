@@ -116,7 +116,7 @@ def write_report(out: Path, methods: list[str], args: argparse.Namespace) -> dic
 
     trajectories_figure(rollouts, figures / "trajectories_C.png")
     demos = [read_episode(p, images=False) for p in episode_paths(out / "demos")]
-    demo_paths = [ep.position_R @ ep.R_CR.T for ep in demos[:-5]]
+    demo_paths = [ep.position_R @ ep.R_CR.T for ep in demos[: len(demos) - args.val_episodes]]
     ours = [np.asarray(r["positions_C"]) for r in rollouts.get("microhookact", [])]
     aligned_endpoints_figure(demo_paths, ours, figures / "aligned_endpoints.png", "MicroHookACT")
     controller = PolicyController(str(out / "runs" / "microhookact"), "best")

@@ -12,8 +12,8 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
 SETUP_TITLES = {
     "standard": "Standard",
@@ -92,11 +92,10 @@ def table_two_markdown(rows: dict[str, Any]) -> str:
         if row.get("recall") is None:
             lines.append(f"| {name} | not run | not run | – | {paper_cell} |")
         else:
-            lines.append(
-                f"| {name} | {row['recall']:.2f} | {row['focality']:.2f} | {row['frames']} | {paper_cell} |"
-            )
+            measured = f"{row['recall']:.2f} | {row['focality']:.2f} | {row['frames']}"
+            lines.append(f"| {name} | {measured} | {paper_cell} |")
     notes = [f"- {name}: {row['note']}" for name, row in rows.items() if row.get("note")]
-    return "\n".join(lines + ([""] + notes if notes else []))
+    return "\n".join(lines + (["", *notes] if notes else []))
 
 
 def _save(fig: plt.Figure, path: Path) -> None:
@@ -184,8 +183,8 @@ def rollout_figure(
     globals_ = [calls[i].global_tokens for i in idx]
     locals_ = [calls[i].local_tokens for i in idx]
     rgb = _pca_rgb(globals_ + locals_)
-    g_side = int(round(len(globals_[0]) ** 0.5))
-    l_side = int(round(len(locals_[0]) ** 0.5))
+    g_side = round(len(globals_[0]) ** 0.5)
+    l_side = round(len(locals_[0]) ** 0.5)
     for col, i in enumerate(idx):
         frame = frames[min(2 * i, len(frames) - 1)]
         ax = fig.add_subplot(grid[0, col])

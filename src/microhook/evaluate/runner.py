@@ -38,14 +38,14 @@ PROTOCOLS: dict[str, dict[str, int]] = {
 }
 
 
-def protocol_jobs(protocol: str) -> list[tuple[str, int]]:
-    """(setup, seed) of every rollout of a protocol."""
+def protocol_jobs(protocol: str, per_setup: int | None = None) -> list[tuple[str, int]]:
+    """(setup, seed) of every rollout of a protocol (at most ``per_setup`` per setup)."""
     if protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {protocol!r}; choose one of {sorted(PROTOCOLS)}")
     return [
         (setup, EVAL_SEED_BASE + i)
         for setup, count in PROTOCOLS[protocol].items()
-        for i in range(count)
+        for i in range(count if per_setup is None else min(count, per_setup))
     ]
 
 

@@ -1,0 +1,105 @@
+"""Evaluator: outcome detection on scripted controllers, metrics, Wilson intervals."""
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from microhook.evaluate.metrics import attention_recall_focality, box_mask, wilson_interval
+from microhook.evaluate.rollout import PREMATURE_STOP, RolloutConfig, rollout
+from microhook.evaluate.runner import ExpertController, protocol_jobs, summarise
+from microhook.sim.contact import OUT_OF_VIEW, SUCCESS
+
+
+@dataclass
+class Out:
+    chunk: np.ndarray
+
+
+class Still:
+    """Never moves: a premature stop."""
+
+    def reset(self):
+        pass
+
+    def act(self, image, info):
+        return Out(np.zeros((10, 3)))
+
+
+class Runaway:
+    """Moves sideways at full speed: the tip leaves the view."""
+
+    def reset(self):
+        pass
+
+    def act(self, image, info):
+        return Out(np.cumsum(np.tile([80.0, 0.0, 0.0], (10, 1)), axis=0))
+
+
+def test_premature_stop_is_detected():
+    result = rollout(Still(), "standard", 5)
+    assert result.outcome == PREMATURE_STOP and not result.success
+    assert result.cycles == RolloutConfig().stop_cycles
+
+
+def test_leaving_the_view_is_detected():
+    result = rollout(Runaway(), "standard", 5)
+    assert result.outcome == OUT_OF_VIEW
+
+
+def test_the_expert_succeeds_and_only_two_steps_per_call_run():
+    result = rollout(ExpertController(), "standard", 100_001, RolloutConfig(executed_steps=1))
+    assert result.outcome == SUCCESS
+    assert result.time_s == pytest.approx(result.cycles * 0.15)
+    assert len(result.positions_R) == result.cycles + 1
+
+
+def test_chunks_are_cumulative_and_two_steps_execute_per_call():
+    calls = []
+
+    class Recorder(Still):
+        def act(self, image, info):
+            calls.append(info["position_R"])
+            return Out(np.cumsum(np.tile([0.0, 0.0, 3.0], (10, 1)), axis=0))
+
+    result = rollout(Recorder(), "standard", 5, RolloutConfig(max_cycles=6))
+    assert len(calls) == 3
+    steps = np.diff(result.positions_C, axis=0)
+    np.testing.assert_allclose(steps[:, 2], 3.0, atol=1.0)  # 3 um per cycle, not 3, 6, ...
+
+
+def test_wilson_intervals_match_known_values():
+    assert wilson_interval(29, 30) == pytest.approx((0.8333, 0.9941), abs=1e-4)
+    assert wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    low, high = wilson_interval(0, 5)
+    assert low == 0.0 and high == pytest.approx(0.4345, abs=1e-4)
+    with pytest.raises(ValueError):
+        wilson_interval(6, 5)
+
+
+def test_attention_metrics_on_hand_made_maps():
+    truth = box_mask((10, 10), [np.array([0.0, 0.0, 4.0, 4.0])])  # 4x4 = 16 pixels
+    assert truth.sum() == 16
+    attention = np.zeros((10, 10))
+    attention[0:2, 0:8] = 0.9  # 16 pixels, 8 of them on the truth
+    recall, focality = attention_recall_focality(attention, truth)
+    assert recall == pytest.approx(8 / 16) and focality == pytest.approx(8 / 16)
+    recall, focality = attention_recall_focality(np.zeros((10, 10)), truth)
+    assert recall == 0.0 and focality == 0.0
+    recall, focality = attention_recall_focality(np.ones((10, 10)), truth)
+    assert recall == 1.0 and focality == pytest.approx(0.16)
+
+
+def test_protocols_and_summary():
+    jobs = protocol_jobs("paper")
+    assert len(jobs) == 30 and sum(s == "standard" for s, _ in jobs) == 10
+    assert len(protocol_jobs("extended")) == 250
+    assert len(protocol_jobs("paper", per_setup=1)) == 5
+    rows = [
+        {"setup": "standard", "success": True, "outcome": "success", "time_s": 10.0},
+        {"setup": "standard", "success": False, "outcome": "fme_bent", "time_s": 30.0},
+        {"setup": "new_fme", "success": True, "outcome": "success", "time_s": 12.0},
+    ]
+    table = summarise(rows)
+    assert table["overall"]["successes"] == 2 and table["overall"]["mean_time_s"] == 11.0
+    assert table["standard"]["failures"] == {"fme_bent": 1}

@@ -1,0 +1,49 @@
+"""End to end: collect, train, evaluate and report, on a tiny scale (the real pipeline)."""
+
+import json
+
+from microhook.cli import main
+
+
+def test_reproduce_tiny_end_to_end(tmp_path, monkeypatch):
+    monkeypatch.setenv("MICROHOOK_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "out"
+    args = [
+        "reproduce",
+        "--out",
+        str(out),
+        "--episodes",
+        "3",
+        "--epochs",
+        "1",
+        "--val-episodes",
+        "1",
+        "--rollouts-per-setup",
+        "1",
+        "--max-cycles",
+        "12",
+        "--stages",
+        "collect",
+        "train",
+        "evaluate",
+        "report",
+    ]
+    assert main(args) == 0
+    results = json.loads((out / "results.json").read_text())
+    table = results["table_I_paper_protocol"]["microhookact"]
+    assert table["overall"]["rollouts"] == 5
+    assert set(table) == {
+        "standard",
+        "hard_position",
+        "new_background",
+        "new_angle",
+        "new_fme",
+        "overall",
+    }
+    report = (out / "report.md").read_text()
+    assert "Ours (MicroHookACT) (measured)" in report and "(paper)" in report
+    for figure in ("trajectories_C.png", "aligned_endpoints.png", "rollout_attention_progress.png"):
+        assert (out / "figures" / figure).stat().st_size > 10_000
+    # A finished stage is not redone: a second run only reports that.
+    assert main(args) == 0
+    assert (out / "stages" / "train.done").exists()
