@@ -72,7 +72,7 @@ def test_modulation_weights_at_delta_are_one_half():
 def test_act_shapes_and_kl():
     act = ACT(32, 10, 2, 1, 4, 64, 0.0, 8, 1)
     visual = torch.randn(2, 20, 32)
-    chunk, mu, logvar = act(visual, torch.randn(2, 10, 3), torch.ones(2, 10, dtype=torch.bool))
+    chunk, mu, _ = act(visual, torch.randn(2, 10, 3), torch.ones(2, 10, dtype=torch.bool))
     assert chunk.shape == (2, 10, 3) and mu.shape == (2, 8)
     chunk, mu, _logvar = act(visual)
     assert mu is None and chunk.shape == (2, 10, 3)

@@ -72,9 +72,9 @@ def test_malformed_setup_names_file_and_field(tmp_path: Path, text, field, expec
 def test_not_yaml_and_missing_file(tmp_path: Path):
     path = tmp_path / "broken.yaml"
     path.write_text("fme: [unclosed\n")
-    with pytest.raises(SetupError, match="broken.yaml"):
+    with pytest.raises(SetupError, match=r"broken\.yaml"):
         load_setup(path)
-    with pytest.raises(FileNotFoundError, match="nothere.yaml"):
+    with pytest.raises(FileNotFoundError, match=r"nothere\.yaml"):
         load_setup(tmp_path / "nothere.yaml")
     with pytest.raises(FileNotFoundError, match="built-in name"):
         load_setup("no_such_setup")

@@ -30,7 +30,7 @@ def measure_edge_sigma_um(dz: float) -> float:
     out = np.zeros_like(edge)
     DefocusBlur(OPTICS).blur_into(out, edge, np.float32(dz), 0, 0)
     profile = out[32]
-    (x0, sigma, amplitude), _ = curve_fit(
+    (x0, sigma, _amplitude), _ = curve_fit(
         _edge_model, columns, profile, p0=(edge_at, 2.0 + abs(dz) / 100.0, 1.0)
     )
     assert abs(x0 - edge_at) < 0.1
@@ -91,7 +91,11 @@ def _fit_band(profile: np.ndarray, centre: float, half_width: float) -> float:
 
     def model(x, sigma, amplitude):
         s = np.sqrt(2.0) * abs(sigma)
-        return amplitude * 0.5 * (erf((x - centre + half_width) / s) - erf((x - centre - half_width) / s))
+        return (
+            amplitude
+            * 0.5
+            * (erf((x - centre + half_width) / s) - erf((x - centre - half_width) / s))
+        )
 
     (sigma, _), _ = curve_fit(model, x, profile, p0=(3.0, 0.9))
     return abs(sigma)
