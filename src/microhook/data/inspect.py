@@ -32,10 +32,15 @@ class TakeSummary:
     """One episode file, as listed in the table and the JSON."""
 
     file: str
+    """File name inside the directory."""
     source: str
+    """'sim-expert', 'teleop' or 'real'."""
     setup: str
+    """Setup (or rig) name."""
     seed: int
+    """Scene seed (simulation) or recording index (rig)."""
     needle: str
+    """Needle name."""
     frames: int
     """Recorded frames T."""
     cycles: int
@@ -43,7 +48,9 @@ class TakeSummary:
     seconds: float
     """``cycles`` times the control period."""
     success: bool
+    """Whether the hook succeeded."""
     outcome: str
+    """Outcome label ('success' or the failure cause)."""
     threading_start: int | None
     """t_thr, the first cycle with the threading flag set; None if never set."""
 
