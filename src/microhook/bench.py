@@ -11,6 +11,8 @@ import sys
 TARGETS: dict[str, str] = {
     "sim": "microhook.sim.bench:bench_sim",
     "features": "microhook.policy.bench:bench_features",
+    "train": "microhook.train.bench:bench_train",
+    "policy": "microhook.train.bench:bench_policy",
 }
 
 
