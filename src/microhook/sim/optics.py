@@ -179,7 +179,8 @@ def illumination_field(
     noise = rng.standard_normal((n, n)).astype(np.float32)
     sigma_px = config.field_scale_um / optics.um_per_px
     slow = cv2.GaussianBlur(noise, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
-    slow /= max(float(slow.std()), 1e-6)
+    # Zero mean, unit spread: the field varies the lamp about `brightness`, never scales it.
+    slow = (slow - slow.mean()) / max(float(slow.std()), 1e-6)
     gain = radial * (1.0 + config.field_amplitude * slow)
     color = np.asarray(config.color, dtype=np.float32)
     return (config.brightness * gain)[..., None] * color[None, None, :]
