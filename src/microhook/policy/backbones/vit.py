@@ -75,7 +75,7 @@ class ViTPreset:
 
 VIT_PRESETS: dict[str, ViTPreset] = {
     # CPU default: 224 px, stride 14 -> 16x16 tokens, fast enough for the 150 ms loop on
-    # a 2-core CPU (stride 7 gives 31x31 at about a fifth of the speed; see docs).
+    # a 2-core CPU (stride 7 gives 31x31 tokens, 2.5 to 5 times slower; see docs).
     "dinov2_vits14": ViTPreset("vit_small_patch14_dinov2", 14, 14, 224, 5),
     # Paper: 384 px, stride 8 -> 47x47 tokens, 6th block.
     "dinov3_vitb16": ViTPreset("vit_base_patch16_dinov3", 16, 8, 384, 5),
