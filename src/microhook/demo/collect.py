@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from microhook.data.episode import Episode, GroundTruth, write_episode
 from microhook.demo.expert import Command, ExpertConfig, ScriptedExpert
+from microhook.files import write_json_atomic
 from microhook.sim.config import to_dict
 from microhook.sim.contact import SUCCESS
 from microhook.sim.env import HookingEnv
@@ -134,7 +135,9 @@ class CollectionReport:
             "saved": len(self.saved),
             "discarded": self.discarded,
             "expert_success_rate": self.success_rate,
-            "mean_length_cycles": float(np.mean(self.lengths_cycles)) if self.lengths_cycles else 0.0,
+            "mean_length_cycles": float(np.mean(self.lengths_cycles))
+            if self.lengths_cycles
+            else 0.0,
             "wall_time_s": self.wall_time_s,
             "files": self.saved,
         }
@@ -177,16 +180,10 @@ def collect(
         seed += 1
     bar.close()
     report.wall_time_s = time.perf_counter() - start
-    _write_json(out / "collection.json", report.as_dict())
+    write_json_atomic(out / "collection.json", report.as_dict())
     if len(report.saved) < episodes:
         raise RuntimeError(
             f"only {len(report.saved)} of {episodes} expert takes succeeded in {limit} attempts "
             f"(see {out / 'collection.json'})"
         )
     return report
-
-
-def _write_json(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    tmp.replace(path)

@@ -19,7 +19,6 @@ gives the same epoch e+1 as an uninterrupted run.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -34,6 +33,7 @@ from tqdm import tqdm
 from microhook.data.augment import AugmentedFrames, AugmentSpec
 from microhook.data.dataset import DatasetConfig, EpisodeDataset, NormStats, compute_norm_stats
 from microhook.data.feature_cache import FeatureCache
+from microhook.files import write_text_atomic
 from microhook.policy.backbones import Backbone, build_backbone
 from microhook.policy.configuration_microhook import PolicyConfig
 from microhook.policy.modeling_microhook import build_model
@@ -139,12 +139,6 @@ def _save_checkpoint(directory: Path, model: torch.nn.Module, state: dict[str, A
         shutil.rmtree(old)
 
 
-def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 @dataclass
 class TrainResult:
     run: Path
@@ -204,7 +198,7 @@ def train(
         saved = PolicyConfig.load(config_path)
         if saved != config:
             raise ValueError(f"{config_path}: the run was started with another config")
-    _write_text(config_path, config.to_json())
+    write_text_atomic(config_path, config.to_json())
     cache = cache or FeatureCache()
     torch.manual_seed(config.seed)
 
@@ -216,7 +210,7 @@ def train(
     train_targets, val_targets = train_set.targets(), val_set.targets()
 
     backbone = backbone_for(config)
-    _write_text(run / "backbone.json", json.dumps(backbone.describe(), indent=2))
+    write_text_atomic(run / "backbone.json", json.dumps(backbone.describe(), indent=2))
     start = time.perf_counter()
     train_features = cached_features(
         backbone, train_set, config.augment_copies, config.seed, cache, progress
@@ -301,6 +295,6 @@ def train(
             best = record["val_loss"]
             _save_checkpoint(run / "best", model, state)
         _save_checkpoint(run / "last", model, state)
-        _write_text(run / "history.json", json.dumps(history, indent=2))
+        write_text_atomic(run / "history.json", json.dumps(history, indent=2))
     writer.close()
     return TrainResult(run, history, feature_seconds, time.perf_counter() - train_start)
