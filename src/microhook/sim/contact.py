@@ -34,7 +34,6 @@ FME_PUSHED = "fme_pushed"
 MISSED = "missed_loop"
 OUT_OF_VIEW = "tip_out_of_view"
 TIME_LIMIT = "time_limit"
-FAILURES = (FME_BENT, FME_PUSHED, MISSED, OUT_OF_VIEW, TIME_LIMIT)
 
 
 @dataclass

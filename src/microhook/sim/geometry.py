@@ -86,9 +86,3 @@ class Camera:
         u, v, _ = self.project(p_R)
         lo, hi = margin_px, self.roi_px - margin_px
         return bool(lo <= u <= hi and lo <= v <= hi)
-
-    def pixel_grid(self) -> tuple[np.ndarray, np.ndarray]:
-        """C's X and Y (um) of every pixel centre, as (H, W) arrays."""
-        centres = np.arange(self.roi_px, dtype=np.float32) + 0.5
-        x, y = self.pixel_to_camera_xy(centres, centres)
-        return np.meshgrid(x.astype(np.float32), y.astype(np.float32))

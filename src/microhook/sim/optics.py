@@ -23,11 +23,6 @@ import numpy as np
 from microhook.sim.config import IlluminationConfig, OpticsConfig, SensorConfig
 
 
-def blur_circle_diameter_um(dz: np.ndarray | float, optics: OpticsConfig) -> np.ndarray:
-    """Geometric blur-circle diameter ``2 NA |dz|`` in um."""
-    return 2.0 * optics.numerical_aperture * np.abs(dz)
-
-
 def diffraction_sigma_um(optics: OpticsConfig) -> float:
     """Gaussian sigma of the in-focus diffraction spot, ``0.21 lambda / NA``."""
     return 0.21 * optics.wavelength_um / optics.numerical_aperture
