@@ -127,3 +127,18 @@ def test_policy_overfits_a_tiny_batch():
         optimizer.step()
         first = first or parts["loss"]
     assert parts["loss"] < first / 10
+
+
+def test_attention_dropout_follows_the_config():
+    from torch import nn
+
+    from microhook.policy.configuration_microhook import preset
+    from microhook.policy.modeling_microhook import build_model
+
+    for name, expected in (("cpu", 0.0), ("paper", 0.1)):
+        config = preset(name).replace(dim=32, feedforward=64, heads=4)
+        model = build_model(config, 16, (8, 8))
+        rates = {m.dropout for m in model.modules() if isinstance(m, nn.MultiheadAttention)}
+        assert rates == {expected}
+        # The residual and feed-forward dropout are unchanged.
+        assert {m.p for m in model.modules() if isinstance(m, nn.Dropout)} == {0.1}

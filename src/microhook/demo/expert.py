@@ -73,6 +73,15 @@ class ExpertConfig:
     """Chance that an in-plane key is pressed once too often."""
     deflection_cue_um: float = 1.0
     """Loop deflection at which the operator sees the contact."""
+    slip_probability: float = 0.1
+    """Chance per cycle, while approaching and in fine alignment, that an unwanted
+    in-plane key is pressed (a slip of the finger or a misread axis); the operator sees
+    the resulting misalignment later and corrects it, as people do. Without slips the
+    demonstrations hold the tip within a few um of the loop's axis all the way in, and a
+    policy never sees how to recover from a larger in-plane error near focus."""
+    slip_steps: tuple[int, int] = (1, 3)
+    """Range of presses of one slip: medium steps while approaching, fine steps in fine
+    alignment."""
 
 
 @dataclass(frozen=True)
@@ -173,11 +182,22 @@ class ScriptedExpert:
                 far, mid, near = c.depth_steps_um
                 defocus = seen["defocus"]
                 dz = far if defocus > 800.0 else mid if defocus > 300.0 else near
+                fix = fix + self._slip(c.medium_step_um)
                 return Command(np.array([fix[0], fix[1], dz]), "C", False, APPROACH)
             self.stage = FINE
         # Fine alignment and the advance go together: small corrections while creeping in.
         fix = self._key_steps(error, c.fine_tolerance_um, fine_only=True)
+        fix = fix + self._slip(c.fine_step_um)
         return Command(np.array([fix[0], fix[1], c.contact_step_um]), "C", False, FINE)
+
+    def _slip(self, step: float) -> np.ndarray:
+        """An unwanted in-plane key press on a random axis and side (usually none)."""
+        c = self.config
+        move = np.zeros(2)
+        if self.rng.random() < c.slip_probability:
+            presses = self.rng.integers(c.slip_steps[0], c.slip_steps[1] + 1)
+            move[self.rng.integers(2)] = self.rng.choice([-1.0, 1.0]) * step * presses
+        return move
 
     @staticmethod
     def _in_plane(move: np.ndarray, stage: int) -> Command:

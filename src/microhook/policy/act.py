@@ -12,8 +12,21 @@ import torch
 from torch import nn
 
 
-def _encoder(dim: int, heads: int, ff: int, dropout: float, layers: int) -> nn.TransformerEncoder:
+def _set_attention_dropout(module: nn.Module, p: float) -> None:
+    """Dropout on the attention weights only (the residual and feed-forward dropout stay).
+
+    On a CPU, sampling a mask over every (query, key) pair costs more than the attention
+    itself, so the cpu preset turns this one off."""
+    for child in module.modules():
+        if isinstance(child, nn.MultiheadAttention):
+            child.dropout = p
+
+
+def _encoder(
+    dim: int, heads: int, ff: int, dropout: float, attention_dropout: float, layers: int
+) -> nn.TransformerEncoder:
     layer = nn.TransformerEncoderLayer(dim, heads, ff, dropout, batch_first=True)
+    _set_attention_dropout(layer, attention_dropout)
     return nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
 
 
@@ -32,20 +45,27 @@ class ACT(nn.Module):
         latent_dim: int,
         cvae_layers: int,
         action_dim: int = 3,
+        attention_dropout: float | None = None,
     ) -> None:
         super().__init__()
+        attention_dropout = dropout if attention_dropout is None else attention_dropout
         self.latent_dim = latent_dim
         self.action_in = nn.Linear(action_dim, dim)
         self.cls = nn.Parameter(torch.randn(1, 1, dim) * 0.02)
         self.cvae_pos = nn.Parameter(torch.randn(1, chunk + 1, dim) * 0.02)
-        self.cvae_encoder = _encoder(dim, heads, feedforward, dropout, cvae_layers)
+        self.cvae_encoder = _encoder(
+            dim, heads, feedforward, dropout, attention_dropout, cvae_layers
+        )
         self.to_latent = nn.Linear(dim, 2 * latent_dim)
         self.latent_in = nn.Linear(latent_dim, dim)
         self.latent_pos = nn.Parameter(torch.randn(1, 1, dim) * 0.02)
-        self.encoder = _encoder(dim, heads, feedforward, dropout, encoder_layers)
+        self.encoder = _encoder(
+            dim, heads, feedforward, dropout, attention_dropout, encoder_layers
+        )
         decoder_layer = nn.TransformerDecoderLayer(
             dim, heads, feedforward, dropout, batch_first=True
         )
+        _set_attention_dropout(decoder_layer, attention_dropout)
         self.decoder = nn.TransformerDecoder(decoder_layer, decoder_layers)
         self.queries = nn.Parameter(torch.randn(1, chunk, dim) * 0.02)
         self.head = nn.Linear(dim, action_dim)

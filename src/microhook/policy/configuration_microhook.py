@@ -74,7 +74,9 @@ class PolicyConfig:
     feedforward: int = 1024
     """Feed-forward width."""
     dropout: float = 0.1
-    """Dropout in the transformer."""
+    """Dropout in the transformer (residual and feed-forward)."""
+    attention_dropout: float = 0.1
+    """Dropout on the transformer's attention weights."""
     latent_dim: int = 32
     """CVAE latent size (z = 0 at inference)."""
     cvae_layers: int = 2
@@ -168,6 +170,7 @@ PRESETS: dict[str, PolicyConfig] = {
         feedforward=512,
         heads=4,
         local_size=5,
+        attention_dropout=0.0,
         lr=1e-4,
         epochs=20,
         augment_copies=1,
@@ -201,6 +204,9 @@ PRESET_DIFFERENCES = {
     "local window": "paper: 11x11 of 47x47 (23% of the field); cpu: 5x5 of 16x16 (31%), "
     "the same part of the field rounded up to an odd size; global stays 8x8",
     "width": "paper: D 256, FF 1024, 8 heads; cpu: D 128, FF 512, 4 heads",
+    "attention dropout": "paper: 0.1 (ACT's default); cpu: 0, because sampling a mask "
+    "over every query-key pair costs more on a CPU than the attention itself (the "
+    "residual and feed-forward dropout of 0.1 stay)",
     "schedule": "paper: lr 1e-5, 100 epochs, no feature cache; cpu: lr 1e-4, 20 epochs, "
     "one cached augmented copy per frame besides the clean one",
 }

@@ -122,6 +122,7 @@ def _act(config: PolicyConfig) -> ACT:
         config.dropout,
         config.latent_dim,
         config.cvae_layers,
+        attention_dropout=config.attention_dropout,
     )
 
 

@@ -1,0 +1,67 @@
+"""The scripted expert: its strategy's invariants and the slip model."""
+
+import numpy as np
+import pytest
+
+from microhook.demo.collect import run_expert
+from microhook.demo.expert import ExpertConfig, ScriptedExpert
+from microhook.sim.env import HookingEnv
+
+
+def _expert(config: ExpertConfig, seed: int = 0) -> ScriptedExpert:
+    env = HookingEnv("standard", needle="demo")
+    env.reset(seed=seed)
+    return ScriptedExpert(config, env.R_CR, env.setup.optics, seed)
+
+
+@pytest.mark.parametrize("seed", [5000, 5001])
+def test_expert_hooks_the_loop_with_monotone_depth_and_flag(seed):
+    env = HookingEnv("standard", needle="demo")
+    episode = run_expert(env, seed)
+    assert episode.outcome == "success"
+    # The threading flag switches on once and stays on.
+    flips = np.flatnonzero(np.diff(episode.threading.astype(int)))
+    assert len(flips) == 1 and episode.threading[-1] == 1
+    # Depth along C's Z never decreases (no palpation), up to the stage's 1 um rounding.
+    depth_C = (episode.position_R @ env.R_CR.T)[:, 2]
+    assert np.all(np.diff(depth_C) > -1.5)
+
+
+def test_slips_press_one_axis_by_whole_steps():
+    expert = _expert(ExpertConfig(slip_probability=1.0, slip_steps=(1, 3)))
+    for _ in range(50):
+        move = expert._slip(10.0)
+        assert np.count_nonzero(move) == 1
+        assert np.abs(move).max() in (10.0, 20.0, 30.0)
+
+
+def test_no_slips_when_their_probability_is_zero():
+    expert = _expert(ExpertConfig(slip_probability=0.0))
+    assert not any(np.any(expert._slip(10.0)) for _ in range(50))
+
+
+def test_slips_show_up_as_in_plane_moves_while_approaching():
+    """With a slip every cycle, approach commands carry in-plane moves even when the
+    tip is judged aligned; without slips an aligned approach moves along C's Z only."""
+    env = HookingEnv("standard", needle="demo")
+    _, info = env.reset(seed=3)
+    loop_C = env.R_CR @ info["loop_R"]
+    tip_C = loop_C + np.array([0.0, 0.0, -600.0])  # aligned, 600 um above the loop
+    _, info = env.reset(seed=3, options={"tip_R": env.R_CR.T @ tip_C})
+    quiet = ScriptedExpert(
+        ExpertConfig(slip_probability=0.0, position_noise_px=0.0, blur_noise_gain=0.0),
+        env.R_CR,
+        env.setup.optics,
+        0,
+    )
+    slipping = ScriptedExpert(
+        ExpertConfig(slip_probability=1.0, position_noise_px=0.0, blur_noise_gain=0.0),
+        env.R_CR,
+        env.setup.optics,
+        0,
+    )
+    quiet_cmd = quiet.act(info)
+    slip_cmd = slipping.act(info)
+    assert quiet_cmd.stage == slip_cmd.stage == 2
+    assert np.all(quiet_cmd.delta[:2] == 0.0) and quiet_cmd.delta[2] > 0
+    assert np.count_nonzero(slip_cmd.delta[:2]) == 1
