@@ -59,9 +59,7 @@ class ACT(nn.Module):
         self.to_latent = nn.Linear(dim, 2 * latent_dim)
         self.latent_in = nn.Linear(latent_dim, dim)
         self.latent_pos = nn.Parameter(torch.randn(1, 1, dim) * 0.02)
-        self.encoder = _encoder(
-            dim, heads, feedforward, dropout, attention_dropout, encoder_layers
-        )
+        self.encoder = _encoder(dim, heads, feedforward, dropout, attention_dropout, encoder_layers)
         decoder_layer = nn.TransformerDecoderLayer(
             dim, heads, feedforward, dropout, batch_first=True
         )

@@ -172,7 +172,7 @@ PRESETS: dict[str, PolicyConfig] = {
         local_size=5,
         attention_dropout=0.0,
         lr=1e-4,
-        epochs=20,
+        epochs=14,
         augment_copies=1,
     ),
 }
@@ -207,7 +207,7 @@ PRESET_DIFFERENCES = {
     "attention dropout": "paper: 0.1 (ACT's default); cpu: 0, because sampling a mask "
     "over every query-key pair costs more on a CPU than the attention itself (the "
     "residual and feed-forward dropout of 0.1 stay)",
-    "schedule": "paper: lr 1e-5, 100 epochs, no feature cache; cpu: lr 1e-4, 20 epochs, "
+    "schedule": "paper: lr 1e-5, 100 epochs, no feature cache; cpu: lr 1e-4, 14 epochs, "
     "one cached augmented copy per frame besides the clean one",
 }
 
