@@ -103,3 +103,33 @@ def test_protocols_and_summary():
     table = summarise(rows)
     assert table["overall"]["successes"] == 2 and table["overall"]["mean_time_s"] == 11.0
     assert table["standard"]["failures"] == {"fme_bent": 1}
+
+
+def test_evaluate_cli_writes_rollouts_summary_and_videos(tmp_path):
+    import json
+
+    import cv2
+
+    from microhook.cli import main
+
+    out = tmp_path / "eval"
+    code = main(
+        ["evaluate", "expert", "--protocol", "paper", "--per-setup", "1", "--max-cycles", "6",
+         "--workers", "1", "--video", "--out", str(out)]
+    )  # fmt: skip
+    assert code == 0
+    rollouts = json.loads((out / "rollouts.json").read_text())
+    assert [r["setup"] for r in rollouts] == [s for s, _ in protocol_jobs("paper", 1)]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["table"]["overall"]["rollouts"] == 5
+    assert "Standard" in (out / "summary.md").read_text()
+    video = cv2.VideoCapture(str(out / "videos" / rollouts[0]["video"]))
+    frames = int(video.get(cv2.CAP_PROP_FRAME_COUNT))
+    assert frames == rollouts[0]["cycles"] + 1
+
+
+def test_evaluate_cli_refuses_a_directory_that_is_not_a_run(tmp_path, capsys):
+    from microhook.cli import main
+
+    assert main(["evaluate", str(tmp_path), "--out", str(tmp_path / "o")]) != 0
+    assert "not a training run" in capsys.readouterr().err

@@ -12,6 +12,7 @@ SUBCOMMANDS: list[str] = [
     "microhook.demo.teleop_cli",
     "microhook.robot.cli",
     "microhook.data.cli",
+    "microhook.evaluate.cli",
     "microhook.reproduce",
     "microhook.bench",
 ]

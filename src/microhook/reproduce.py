@@ -22,10 +22,9 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import cv2
-
 from microhook.demo.collect import collect, command_to_camera
 from microhook.demo.expert import ExpertConfig, ScriptedExpert
+from microhook.evaluate.video import write_video
 from microhook.files import write_json_atomic
 from microhook.policy.configuration_microhook import CNN_BACKBONE, PRESETS, PolicyConfig, preset
 from microhook.sim.config import BUILTIN_SETUPS
@@ -38,27 +37,18 @@ def write_rollout_video(path: Path, setup: str = "standard", seed: int = 0) -> d
     env = HookingEnv(setup)
     image, info = env.reset(seed=seed)
     expert = ScriptedExpert(ExpertConfig(), env.R_CR, env.setup.optics, seed)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fps = 1.0 / env.setup.episode.control_period_s
-    n = env.setup.optics.roi_px
-    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (n, n))
-    if not writer.isOpened():
-        raise OSError(f"cannot open a video writer for {path}")
-    frames = 0
+    frames, labels = [], []
     while True:
         command = expert.act(info)
-        label = f"t={info['time_s']:.2f}s stage {command.stage}"
-        bgr = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
-        cv2.putText(bgr, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1)
-        writer.write(bgr)
-        frames += 1
+        frames.append(image)
+        labels.append(f"t={info['time_s']:.2f}s stage {command.stage}")
         image, _, terminated, truncated, info = env.step(command_to_camera(env, command))
         if terminated or truncated:
-            writer.write(cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+            frames.append(image)
+            labels.append(f"t={info['time_s']:.2f}s {info['outcome']}")
             break
-    writer.release()
-    tmp.replace(path)
-    return {"frames": frames + 1, "outcome": info["outcome"], "time_s": info["time_s"]}
+    write_video(path, frames, 1.0 / env.setup.episode.control_period_s, labels)
+    return {"frames": len(frames), "outcome": info["outcome"], "time_s": info["time_s"]}
 
 
 def _stage_preview(out: Path, args: argparse.Namespace) -> dict[str, object]:

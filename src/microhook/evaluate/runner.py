@@ -109,7 +109,7 @@ class ExpertController:
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(spec: ControllerSpec, config: RolloutConfig) -> None:
+def _init_worker(spec: ControllerSpec, config: RolloutConfig, video_dir: str | None) -> None:
     import torch
 
     torch.set_num_threads(1)
@@ -117,6 +117,7 @@ def _init_worker(spec: ControllerSpec, config: RolloutConfig) -> None:
         PolicyController(spec.run, spec.checkpoint) if spec.kind == "policy" else ExpertController()
     )
     _WORKER["config"] = config
+    _WORKER["video_dir"] = video_dir
 
 
 def _run_job(job: tuple[str, int]) -> dict[str, Any]:
@@ -124,13 +125,24 @@ def _run_job(job: tuple[str, int]) -> dict[str, Any]:
     config: RolloutConfig = _WORKER["config"]
     if _WORKER["controller"].__class__ is ExpertController:
         config = RolloutConfig(**{**config.__dict__, "executed_steps": 1})
-    result = rollout(_WORKER["controller"], setup, seed, config)
-    return {
+    video_dir = _WORKER["video_dir"]
+    result = rollout(_WORKER["controller"], setup, seed, config, record_frames=bool(video_dir))
+    row = {
         **result.summary(),
         "positions_C": result.positions_C.tolist(),
         "progress": result.progress,
         "w_local": result.w_local,
     }
+    if video_dir:
+        from microhook.evaluate.video import write_video
+
+        name = f"{setup}_{seed}.mp4"
+        period = result.time_s / max(result.cycles, 1)
+        labels = [f"{setup} {seed} t={i * period:.2f}s" for i in range(len(result.frames))]
+        labels[-1] += f" {result.outcome}"
+        write_video(Path(video_dir) / name, result.frames, 1.0 / period, labels)
+        row["video"] = name
+    return row
 
 
 def evaluate(
@@ -140,13 +152,18 @@ def evaluate(
     workers: int | None = None,
     progress: bool = True,
     jobs: list[tuple[str, int]] | None = None,
+    video_dir: Path | None = None,
 ) -> list[dict[str, Any]]:
-    """Run every rollout of ``protocol`` (or ``jobs``), in parallel over the cores."""
+    """Run every rollout of ``protocol`` (or ``jobs``), in parallel over the cores;
+    with ``video_dir``, each rollout's microscope view is also written there as MP4."""
     config = config or RolloutConfig()
+    if video_dir is not None:
+        Path(video_dir).mkdir(parents=True, exist_ok=True)
     jobs = jobs if jobs is not None else protocol_jobs(protocol)
     workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
     context = mp.get_context("spawn")
-    with context.Pool(workers, initializer=_init_worker, initargs=(spec, config)) as pool:
+    video = None if video_dir is None else str(video_dir)
+    with context.Pool(workers, initializer=_init_worker, initargs=(spec, config, video)) as pool:
         results = list(
             tqdm(
                 pool.imap(_run_job, jobs),

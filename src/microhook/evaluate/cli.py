@@ -1,0 +1,73 @@
+"""``microhook evaluate``: closed-loop rollouts of one trained run (or the scripted expert)
+on a protocol, written as per-rollout JSON plus a summary (JSON and Markdown)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from microhook.evaluate.report import table_one_markdown
+from microhook.evaluate.rollout import RolloutConfig
+from microhook.evaluate.runner import PROTOCOLS, ControllerSpec, evaluate, protocol_jobs, summarise
+from microhook.files import write_json_atomic, write_text_atomic
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "evaluate", help="closed-loop rollouts of a trained run on a protocol"
+    )
+    parser.add_argument("run", help="run directory of `microhook train`, or 'expert'")
+    parser.add_argument("--protocol", default="paper", choices=sorted(PROTOCOLS))
+    parser.add_argument("--out", type=Path, required=True, help="output directory")
+    parser.add_argument("--checkpoint", default="best", choices=["best", "last"])
+    parser.add_argument("--per-setup", type=int, help="cap the rollouts of each setup")
+    parser.add_argument("--max-cycles", type=int, help="cap the rollout length (cycles)")
+    parser.add_argument("--needle", default="eval", help="needle name or YAML (default: eval)")
+    parser.add_argument("--workers", type=int, help="worker processes (default: all cores)")
+    parser.add_argument("--video", action="store_true", help="also write one MP4 per rollout")
+    parser.set_defaults(func=_evaluate)
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    if args.run == "expert":
+        spec, name = ControllerSpec("expert"), "expert"
+    else:
+        run = Path(args.run)
+        if not (run / "config.json").is_file():
+            raise FileNotFoundError(f"{run}: not a training run (no config.json); or use 'expert'")
+        spec, name = ControllerSpec("policy", str(run), args.checkpoint), run.name
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    config = RolloutConfig(needle=args.needle, max_cycles=args.max_cycles)
+    start = time.perf_counter()
+    rollouts = evaluate(
+        spec,
+        args.protocol,
+        config,
+        workers=args.workers,
+        jobs=protocol_jobs(args.protocol, args.per_setup),
+        video_dir=out / "videos" if args.video else None,
+    )
+    seconds = time.perf_counter() - start
+    summary = {
+        "run": args.run,
+        "protocol": args.protocol,
+        "needle": args.needle,
+        "wall_time_s": seconds,
+        "table": summarise(rollouts),
+    }
+    write_json_atomic(out / "rollouts.json", rollouts)
+    write_json_atomic(out / "summary.json", summary)
+    intervals = args.protocol != "paper"
+    markdown = table_one_markdown({name: summary["table"]}, intervals=intervals)
+    write_text_atomic(out / "summary.md", f"# {name}, {args.protocol} protocol\n\n{markdown}\n")
+    print(
+        json.dumps(
+            {k: v for k, v in summary.items() if k != "table"}
+            | {"overall": summary["table"]["overall"]},
+            indent=2,
+        )
+    )
+    return 0
