@@ -25,6 +25,7 @@ import os
 import shutil
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -127,8 +128,10 @@ class FeatureCache:
         *,
         batch_size: int = 16,
         progress: bool = True,
+        on_batch: Callable[[int], None] | None = None,
     ) -> np.memmap:
-        """Features (N, C, h, w) of every frame: read from the cache, or computed once."""
+        """Features (N, C, h, w) of every frame: read from the cache, or computed once;
+        ``on_batch(n)`` is called after each batch of ``n`` computed frames."""
         if backbone.learnable:
             raise ValueError(
                 f"{backbone.name} is learnable: its features change while training, "
@@ -141,7 +144,7 @@ class FeatureCache:
         cached = self.open(key)
         if cached is not None:
             return cached
-        self._compute(backbone, frames, fields, key, batch_size, progress)
+        self._compute(backbone, frames, fields, key, batch_size, progress, on_batch)
         features = self.open(key)
         if features is None:
             raise RuntimeError(f"feature cache entry {self.root / key} vanished after writing")
@@ -155,6 +158,7 @@ class FeatureCache:
         key: str,
         batch_size: int,
         progress: bool,
+        on_batch: Callable[[int], None] | None = None,
     ) -> None:
         count = len(frames)
         shape = (count, backbone.out_channels, *backbone.grid_size())
@@ -189,6 +193,8 @@ class FeatureCache:
                         )
                     out[start:stop] = values
                     bar.update(stop - start)
+                    if on_batch is not None:
+                        on_batch(stop - start)
             out.flush()
             del out
             seconds = time.perf_counter() - start_time

@@ -76,18 +76,21 @@ class Policy:
         backbone = backbone_for(config)
         model = build_model(config, backbone.out_channels, backbone.grid_size())
         state = load_file(weights)
-        missing, unexpected = model.load_state_dict(state, strict=False)
+        expected = model.state_dict()
+        missing = sorted(set(expected) - set(state))
+        unexpected = sorted(set(state) - set(expected))
         if missing or unexpected:
             raise ValueError(
                 f"{weights}: checkpoint does not match the model of {run / 'config.json'} "
-                f"(missing {sorted(missing)[:3]}, unexpected {sorted(unexpected)[:3]})"
+                f"(missing {missing[:3]}, unexpected {unexpected[:3]})"
             )
-        for name, tensor in model.state_dict().items():
+        for name, tensor in expected.items():
             if state[name].shape != tensor.shape:
                 raise ValueError(
                     f"{weights}: field '{name}': shape {tuple(state[name].shape)}, "
-                    f"expected {tuple(tensor.shape)}"
+                    f"expected {tuple(tensor.shape)} from {run / 'config.json'}"
                 )
+        model.load_state_dict(state)
         return cls(config, backbone, model, stats)
 
     def reset(self) -> None:

@@ -19,6 +19,8 @@ gives the same epoch e+1 as an uninterrupted run.
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
+import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -72,23 +74,70 @@ def backbone_for(config: PolicyConfig) -> Backbone:
     )
 
 
+def feature_sources(
+    train_set: EpisodeDataset, val_set: EpisodeDataset, copies: int, seed: int
+) -> list[tuple[Any, dict[str, Any]]]:
+    """(frames, cache key extra) of the clean training frames, their ``copies`` augmented
+    copies, and the clean validation frames, in that order."""
+    clean = DatasetFrames(train_set)
+    sources: list[tuple[Any, dict[str, Any]]] = [(clean, {"augment": None})]
+    for c in range(1, copies + 1):
+        copy = AugmentedFrames(clean, AugmentSpec(), c, seed)
+        sources.append((copy, copy.key_extra()))
+    sources.append((DatasetFrames(val_set), {"augment": None}))
+    return sources
+
+
+_FEATURE_WORKER: dict[str, Any] = {}
+
+
+def _init_feature_worker(config: PolicyConfig, cache: FeatureCache, done: Any) -> None:
+    torch.set_num_threads(1)
+    _FEATURE_WORKER.update(backbone=backbone_for(config), cache=cache, done=done)
+
+
+def _count_done(frames: int) -> None:
+    with _FEATURE_WORKER["done"].get_lock():
+        _FEATURE_WORKER["done"].value += frames
+
+
+def _compute_source(job: tuple[Any, dict[str, Any]]) -> None:
+    frames, extra = job
+    _FEATURE_WORKER["cache"].get_or_compute(
+        _FEATURE_WORKER["backbone"], frames, extra, progress=False, on_batch=_count_done
+    )
+
+
 def cached_features(
+    config: PolicyConfig,
     backbone: Backbone,
-    dataset: EpisodeDataset,
-    copies: int,
-    seed: int,
+    sources: list[tuple[Any, dict[str, Any]]],
     cache: FeatureCache,
     progress: bool = True,
 ) -> list[np.ndarray]:
-    """Features of the clean frames and of ``copies`` augmented copies (memory-mapped)."""
-    clean = DatasetFrames(dataset)
-    sources: list[Any] = [clean]
-    sources += [AugmentedFrames(clean, AugmentSpec(), c, seed) for c in range(1, copies + 1)]
-    out = []
-    for source in sources:
-        extra = source.key_extra() if isinstance(source, AugmentedFrames) else {"augment": None}
-        out.append(cache.get_or_compute(backbone, source, extra, progress=progress))
-    return out
+    """Memory-mapped features of every source, computed once into the cache.
+
+    On a CPU, missing sources are computed in parallel by single-threaded worker
+    processes (one per core): a ViT on two cores runs faster as two one-thread
+    processes than as one two-thread process, and the augmentation of one source
+    overlaps the other's backbone.
+    """
+    missing = [job for job in sources if cache.open(cache.key(backbone, *job)) is None]
+    workers = min(len(missing), os.cpu_count() or 1)
+    if workers > 1 and backbone.mean_px.device.type == "cpu":
+        context = mp.get_context("spawn")
+        done = context.Value("q", 0)
+        frames = sum(len(f) for f, _ in missing)
+        with (
+            context.Pool(workers, _init_feature_worker, (config, cache, done)) as pool,
+            tqdm(total=frames, unit="frame", desc="features", disable=not progress) as bar,
+        ):
+            result = pool.map_async(_compute_source, missing, chunksize=1)
+            while not result.ready():
+                result.wait(1.0)
+                bar.update(done.value - bar.n)
+            result.get()  # re-raises a worker's error here
+    return [cache.get_or_compute(backbone, f, extra, progress=progress) for f, extra in sources]
 
 
 @dataclass
@@ -212,10 +261,8 @@ def train(
     backbone = backbone_for(config)
     write_text_atomic(run / "backbone.json", json.dumps(backbone.describe(), indent=2))
     start = time.perf_counter()
-    train_features = cached_features(
-        backbone, train_set, config.augment_copies, config.seed, cache, progress
-    )
-    val_features = cached_features(backbone, val_set, 0, config.seed, cache, progress)[0]
+    sources = feature_sources(train_set, val_set, config.augment_copies, config.seed)
+    *train_features, val_features = cached_features(config, backbone, sources, cache, progress)
     feature_seconds = time.perf_counter() - start
     train_set.close()
     val_set.close()

@@ -1,0 +1,107 @@
+"""Trainer: parallel cached features, exact resume, checkpoints that load and refuse
+configs that do not match."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from microhook.data.dataset import DatasetConfig, EpisodeDataset
+from microhook.data.feature_cache import FeatureCache
+from microhook.demo.collect import collect
+from microhook.policy.configuration_microhook import preset
+from microhook.policy.inference import Policy
+from microhook.train.trainer import backbone_for, cached_features, feature_sources, train
+
+TINY = preset("cpu").replace(dim=32, feedforward=64, heads=4, epochs=2, batch_size=16)
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos")
+    collect(out, 3, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return FeatureCache(tmp_path_factory.mktemp("cache"))
+
+
+def _splits(demos):
+    config = DatasetConfig(val_episodes=1)
+    return EpisodeDataset(demos, "train", config), EpisodeDataset(demos, "val", config)
+
+
+def test_parallel_feature_workers_match_one_process(demos, cache, tmp_path):
+    backbone = backbone_for(TINY)
+    train_set, val_set = _splits(demos)
+    sources = feature_sources(train_set, val_set, 1, seed=0)
+    parallel = cached_features(TINY, backbone, sources, cache, progress=False)
+    assert [len(f) for f in parallel] == [len(train_set), len(train_set), len(val_set)]
+    serial_cache = FeatureCache(tmp_path / "serial")
+    for (frames, extra), features in zip(sources, parallel, strict=True):
+        serial = serial_cache.get_or_compute(backbone, frames, extra, progress=False)
+        np.testing.assert_allclose(
+            np.asarray(serial, np.float32), np.asarray(features, np.float32), atol=2e-2
+        )
+    # The augmented copy really differs from the clean frames.
+    assert not np.allclose(np.asarray(parallel[0]), np.asarray(parallel[1]))
+
+
+def test_resume_continues_the_run_exactly(demos, cache, tmp_path):
+    straight = train(TINY, demos, tmp_path / "a", cache=cache, progress=False, val_episodes=1)
+    train(TINY, demos, tmp_path / "b", cache=cache, progress=False, max_epochs=1, val_episodes=1)
+    resumed = train(
+        TINY, demos, tmp_path / "b", cache=cache, progress=False, resume=True, val_episodes=1
+    )
+    assert len(resumed.history) == 2
+    for key in ("train_loss", "val_loss"):
+        assert resumed.history[1][key] == pytest.approx(straight.history[1][key], rel=1e-6)
+    a = load_file(tmp_path / "a" / "last" / "model.safetensors")
+    b = load_file(tmp_path / "b" / "last" / "model.safetensors")
+    for name, tensor in a.items():
+        torch.testing.assert_close(b[name], tensor, rtol=1e-5, atol=1e-6)
+
+
+def test_resume_with_another_config_is_refused(demos, cache, tmp_path):
+    train(TINY, demos, tmp_path / "r", cache=cache, progress=False, max_epochs=1, val_episodes=1)
+    with pytest.raises(ValueError, match="another config"):
+        train(
+            TINY.replace(lr=1e-3),
+            demos,
+            tmp_path / "r",
+            cache=cache,
+            progress=False,
+            resume=True,
+            val_episodes=1,
+        )
+
+
+def test_a_loaded_policy_acts_like_the_trained_model(demos, cache, tmp_path):
+    run = tmp_path / "run"
+    train(TINY, demos, run, cache=cache, progress=False, max_epochs=1, val_episodes=1)
+    first, second = Policy.load(run), Policy.load(run)
+    image = EpisodeDataset(demos, "val", DatasetConfig(val_episodes=1)).frame(5)
+    out_a, out_b = first.act(image), second.act(image)
+    assert out_a.chunk.shape == (TINY.chunk, 3)
+    np.testing.assert_array_equal(out_a.chunk, out_b.chunk)
+    assert out_a.attention.shape == first.model.visual.grid
+    assert 0.0 <= out_a.w_local <= 1.0
+
+
+def test_a_checkpoint_whose_config_does_not_match_is_refused(demos, cache, tmp_path):
+    run = tmp_path / "run"
+    train(TINY, demos, run, cache=cache, progress=False, max_epochs=1, val_episodes=1)
+    config = json.loads((run / "config.json").read_text())
+    config["dim"] = 48  # the weights were trained with dim 32
+    (run / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match=r"model\.safetensors"):
+        Policy.load(run)
+    config["dim"] = 32
+    config["slot_count"] = 2  # a field this version does not know
+    (run / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match="'slot_count'"):
+        Policy.load(run)
