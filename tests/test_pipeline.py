@@ -47,3 +47,23 @@ def test_reproduce_tiny_end_to_end(tmp_path, monkeypatch):
     # A finished stage is not redone: a second run only reports that.
     assert main(args) == 0
     assert (out / "stages" / "train.done").exists()
+
+
+def test_reproduce_all_methods_trains_side_by_side(tmp_path, monkeypatch):
+    """--all-methods: every baseline and the CNN variant train (two at a time on two
+    cores), are evaluated, and make Table I and Table II."""
+    monkeypatch.setenv("MICROHOOK_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "out"
+    args = ["reproduce", "--out", str(out), "--all-methods", "--episodes", "3", "--epochs", "1",
+            "--val-episodes", "1", "--rollouts-per-setup", "1", "--max-cycles", "8",
+            "--stages", "collect", "train", "evaluate", "report"]  # fmt: skip
+    assert main(args) == 0
+    trained = json.loads((out / "stages" / "train.done").read_text())
+    methods = ["microhookact", "microhookact_noadapt", "dinov3act", "microact3d", "hlf"]
+    for method in [*methods, "microhookact_cnn"]:
+        assert trained[method]["final"]["epoch"] == 1
+        assert (out / "runs" / method / "best" / "model.safetensors").exists()
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["table_I_paper_protocol"]) == {*methods, "expert"}
+    assert results["table_II"] is not None
+    assert "Table II" in (out / "report.md").read_text()

@@ -80,24 +80,63 @@ def method_config(method: str, preset_name: str) -> PolicyConfig:
     return config
 
 
-def _stage_train(out: Path, args: argparse.Namespace) -> dict[str, object]:
+def _train_job(job: tuple[str, PolicyConfig, Path, int, int, int]) -> dict[str, object]:
+    import torch
+
     from microhook.train.trainer import train
 
-    summary: dict[str, object] = {}
+    method, config, out, val_episodes, threads, position = job
+    torch.set_num_threads(threads)
+    run = out / "runs" / method
+    resume = (run / "last").exists()
+    result = train(
+        config, out / "demos", run, resume=resume, val_episodes=val_episodes, bar_position=position
+    )
+    return {
+        "run": str(run.relative_to(out)),
+        "feature_seconds": result.feature_seconds,
+        "train_seconds": result.train_seconds,
+        "final": result.final,
+    }
+
+
+def _stage_train(out: Path, args: argparse.Namespace) -> dict[str, object]:
+    """Train every method; with several, the frozen features are cached first (once per
+    backbone), then the trainings run side by side, one single-threaded process per
+    core (a small model does not scale to two threads)."""
+    import multiprocessing as mp
+    import os
+
+    from microhook.train.trainer import prepare_features
+
     trained = [*methods(args), "microhookact_cnn"] if args.all_methods else methods(args)
+    # The slowest first, so that the last ones to finish are short (raw-token methods
+    # attend over 256 tokens, MicroHookACT over 89, the CNN maps are 7x7).
+    slow_first = ["hlf", "dinov3act", "microhookact", "microhookact_noadapt"]
+    trained.sort(key=lambda m: slow_first.index(m) if m in slow_first else len(slow_first))
+    configs = {}
     for method in trained:
-        run = out / "runs" / method
         config = method_config(method, args.preset)
-        if args.epochs is not None:
-            config = config.replace(epochs=args.epochs)
-        resume = (run / "last").exists()
-        result = train(config, out / "demos", run, resume=resume, val_episodes=args.val_episodes)
-        summary[method] = {
-            "run": str(run.relative_to(out)),
-            "feature_seconds": result.feature_seconds,
-            "train_seconds": result.train_seconds,
-            "final": result.final,
-        }
+        configs[method] = config if args.epochs is None else config.replace(epochs=args.epochs)
+    cpus = len(os.sched_getaffinity(0))
+    workers = min(cpus, len(trained))
+    if workers == 1:
+        return {m: _train_job((m, c, out, args.val_episodes, cpus, 0)) for m, c in configs.items()}
+    feature_seconds: dict[str, float] = {}
+    for config in configs.values():
+        if config.backbone not in feature_seconds:
+            feature_seconds[config.backbone] = prepare_features(
+                config, out / "demos", val_episodes=args.val_episodes
+            )
+    jobs = [
+        (m, c, out, args.val_episodes, max(1, cpus // workers), i % workers)
+        for i, (m, c) in enumerate(configs.items())
+    ]
+    with mp.get_context("spawn").Pool(workers) as pool:
+        results = pool.map(_train_job, jobs, chunksize=1)
+    summary: dict[str, object] = dict(zip(configs, results, strict=True))
+    summary["feature_seconds_by_backbone"] = feature_seconds
+    summary["parallel_trainings"] = workers
     return summary
 
 

@@ -38,15 +38,20 @@ TABLE_TWO_FRAMES = 50
 
 
 def attention_metrics(
-    run: Path, frames: int = TABLE_TWO_FRAMES, first_seed: int = 200_000
+    run: Path,
+    frames: int = TABLE_TWO_FRAMES,
+    first_seed: int = 200_000,
+    max_cycles: int | None = None,
 ) -> dict[str, Any]:
-    """Mean recall/focality over ``frames`` clear-tip frames of closed-loop rollouts."""
+    """Mean recall/focality over ``frames`` clear-tip frames of closed-loop rollouts
+    (at most 40 rollouts of at most ``max_cycles`` cycles)."""
     controller = PolicyController(str(run), "best")
     half_dof = depth_of_field_um(load_setup("standard").optics) / 2.0
     recalls, focalities = [], []
     seed = first_seed
     while len(recalls) < frames and seed < first_seed + 40:
-        result = rollout(controller, "standard", seed, RolloutConfig(), record_calls=True)
+        config = RolloutConfig(max_cycles=max_cycles)
+        result = rollout(controller, "standard", seed, config, record_calls=True)
         clear = [i for i, info in enumerate(result.infos) if abs(info["tip_defocus_um"]) < half_dof]
         # Spread the chosen frames over the clear part of the rollout.
         for i in clear[:: max(1, len(clear) // 10)]:
@@ -60,6 +65,8 @@ def attention_metrics(
             if len(recalls) == frames:
                 break
         seed += 1
+    if not recalls:
+        return {"recall": None, "focality": None, "frames": 0}
     return {
         "recall": float(np.mean(recalls)),
         "focality": float(np.mean(focalities)),
@@ -71,13 +78,13 @@ def _table_two(out: Path, args: argparse.Namespace) -> dict[str, Any]:
     rows: dict[str, Any] = {}
     vit = out / "runs" / "microhookact"
     rows["DINOv2 ViT-S/14 (frozen; the cpu preset's ViT)"] = {
-        **attention_metrics(vit),
+        **attention_metrics(vit, max_cycles=args.max_cycles),
         "paper": PAPER_TABLE_II["DINOv3-ViT (frozen)"],
     }
     cnn = out / "runs" / "microhookact_cnn"
     if cnn.exists():
         rows["EfficientNet-Lite0 (frozen; the cpu preset's CNN)"] = {
-            **attention_metrics(cnn),
+            **attention_metrics(cnn, max_cycles=args.max_cycles),
             "paper": PAPER_TABLE_II["ResNet-18 (frozen)"],
         }
     for name in ("ResNet-18 (learnable)", "DINOv3-ViT (learnable)"):
@@ -121,7 +128,12 @@ def write_report(out: Path, methods: list[str], args: argparse.Namespace) -> dic
     aligned_endpoints_figure(demo_paths, ours, figures / "aligned_endpoints.png", "MicroHookACT")
     controller = PolicyController(str(out / "runs" / "microhookact"), "best")
     shown = rollout(
-        controller, "standard", 100_000, RolloutConfig(), record_frames=True, record_calls=True
+        controller,
+        "standard",
+        100_000,
+        RolloutConfig(max_cycles=args.max_cycles),
+        record_frames=True,
+        record_calls=True,
     )
     rollout_figure(shown.frames, shown.calls, figures / "rollout_attention_progress.png")
 

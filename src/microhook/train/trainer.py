@@ -223,6 +223,28 @@ def evaluate_loss(
     return {key: value / count for key, value in totals.items()}
 
 
+def prepare_features(
+    config: PolicyConfig,
+    data: Path,
+    *,
+    cache: FeatureCache | None = None,
+    progress: bool = True,
+    val_episodes: int = 5,
+) -> float:
+    """Fill the feature cache with everything ``train`` will read for ``config`` on
+    ``data`` (so several trainings on one backbone can then run side by side); returns
+    the seconds spent."""
+    dataset_config = DatasetConfig(chunk=config.chunk, rho=config.rho_um, val_episodes=val_episodes)
+    train_set = EpisodeDataset(data, "train", dataset_config)
+    val_set = EpisodeDataset(data, "val", dataset_config)
+    start = time.perf_counter()
+    sources = feature_sources(train_set, val_set, config.augment_copies, config.seed)
+    cached_features(config, backbone_for(config), sources, cache or FeatureCache(), progress)
+    train_set.close()
+    val_set.close()
+    return time.perf_counter() - start
+
+
 def train(
     config: PolicyConfig,
     data: Path,
@@ -233,10 +255,12 @@ def train(
     progress: bool = True,
     max_epochs: int | None = None,
     val_episodes: int = 5,
+    bar_position: int | None = None,
 ) -> TrainResult:
     """Train ``config`` on the episodes in ``data`` into the run directory ``run``.
 
-    ``max_epochs`` stops early (for tests and interrupted runs); ``resume`` continues
+    ``max_epochs`` stops early (for tests and interrupted runs); ``bar_position`` places
+    the progress bar when several trainings share a terminal; ``resume`` continues
     from ``run/last`` with the saved config, which must equal ``config``. The last
     ``val_episodes`` episodes by file name are the validation split (the paper: 5).
     """
@@ -297,7 +321,8 @@ def train(
         sums: dict[str, float] = {}
         bar = tqdm(
             range(steps_per_epoch),
-            desc=f"epoch {epoch + 1}/{config.epochs}",
+            desc=f"{run.name} epoch {epoch + 1}/{config.epochs}",
+            position=bar_position,
             unit="step",
             disable=not progress,
         )
