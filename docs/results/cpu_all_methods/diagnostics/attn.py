@@ -45,7 +45,10 @@ for path in sorted(glob.glob(f"{sys.argv[2]}/episode_*.h5"))[-5:]:
         )
 s = np.array(stats)
 print("n", len(s))
-print("mean attention: tip box %.3f loop box %.3f rest %.3f max %.3f" % tuple(s[:, :4].mean(0)))
+tip_a, loop_a, rest_a, max_a = s[:, :4].mean(0)
+print(
+    f"mean attention: tip box {tip_a:.3f} loop box {loop_a:.3f} rest {rest_a:.3f} max {max_a:.3f}"
+)
 print(
     "centroid px",
     s[:5, 4:6].round(0).tolist(),

@@ -30,11 +30,11 @@ def load(split):
     feats = cached_features(bb, ds, 0, 0, FeatureCache(), progress=False)[0]
     tg = ds.targets()
     offs = []
-    for e, path in enumerate(ds.episodes):
+    for path in ds.episodes:
         f = h5py.File(path)
         R = f.attrs["R_CR"]
         offs.append((f["gt/tip_R"][:] - f["gt/loop_R"][:]) @ R.T)
-    off = np.stack([offs[e][t] for e, t in zip(tg["episode"], tg["frame"])])
+    off = np.stack([offs[e][t] for e, t in zip(tg["episode"], tg["frame"], strict=True)])
     sel = (tg["threading"] == 0) & (off[:, 2] > -300) & (off[:, 2] < 0)
     return torch.from_numpy(
         np.asarray(feats[np.flatnonzero(sel)], dtype=np.float32)
