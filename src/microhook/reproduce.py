@@ -122,12 +122,12 @@ def _stage_train(out: Path, args: argparse.Namespace) -> dict[str, object]:
     workers = min(cpus, len(trained))
     if workers == 1:
         return {m: _train_job((m, c, out, args.val_episodes, cpus, 0)) for m, c in configs.items()}
-    feature_seconds: dict[str, float] = {}
-    for config in configs.values():
-        if config.backbone not in feature_seconds:
-            feature_seconds[config.backbone] = prepare_features(
-                config, out / "demos", val_episodes=args.val_episodes
-            )
+    # Every config's features, computed once: a config whose entries are already cached
+    # (another method on the same backbone) only hashes the episodes.
+    feature_seconds = {
+        m: prepare_features(c, out / "demos", val_episodes=args.val_episodes)
+        for m, c in configs.items()
+    }
     jobs = [
         (m, c, out, args.val_episodes, max(1, cpus // workers), i % workers)
         for i, (m, c) in enumerate(configs.items())
@@ -135,7 +135,7 @@ def _stage_train(out: Path, args: argparse.Namespace) -> dict[str, object]:
     with mp.get_context("spawn").Pool(workers) as pool:
         results = pool.map(_train_job, jobs, chunksize=1)
     summary: dict[str, object] = dict(zip(configs, results, strict=True))
-    summary["feature_seconds_by_backbone"] = feature_seconds
+    summary["prepare_feature_seconds"] = feature_seconds
     summary["parallel_trainings"] = workers
     return summary
 

@@ -49,8 +49,8 @@ def attention_metrics(
     half_dof = depth_of_field_um(load_setup("standard").optics) / 2.0
     recalls, focalities = [], []
     seed = first_seed
+    config = RolloutConfig(max_cycles=max_cycles)
     while len(recalls) < frames and seed < first_seed + 40:
-        config = RolloutConfig(max_cycles=max_cycles)
         result = rollout(controller, "standard", seed, config, record_calls=True)
         clear = [i for i, info in enumerate(result.infos) if abs(info["tip_defocus_um"]) < half_dof]
         # Spread the chosen frames over the clear part of the rollout.

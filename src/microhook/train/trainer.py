@@ -223,6 +223,16 @@ def evaluate_loss(
     return {key: value / count for key, value in totals.items()}
 
 
+def _splits(
+    config: PolicyConfig, data: Path, val_episodes: int
+) -> tuple[EpisodeDataset, EpisodeDataset]:
+    dataset_config = DatasetConfig(chunk=config.chunk, rho=config.rho_um, val_episodes=val_episodes)
+    return (
+        EpisodeDataset(data, "train", dataset_config),
+        EpisodeDataset(data, "val", dataset_config),
+    )
+
+
 def prepare_features(
     config: PolicyConfig,
     data: Path,
@@ -233,10 +243,8 @@ def prepare_features(
 ) -> float:
     """Fill the feature cache with everything ``train`` will read for ``config`` on
     ``data`` (so several trainings on one backbone can then run side by side); returns
-    the seconds spent."""
-    dataset_config = DatasetConfig(chunk=config.chunk, rho=config.rho_um, val_episodes=val_episodes)
-    train_set = EpisodeDataset(data, "train", dataset_config)
-    val_set = EpisodeDataset(data, "val", dataset_config)
+    the seconds spent (a few, for hashing the episodes, when all is cached already)."""
+    train_set, val_set = _splits(config, data, val_episodes)
     start = time.perf_counter()
     sources = feature_sources(train_set, val_set, config.augment_copies, config.seed)
     cached_features(config, backbone_for(config), sources, cache or FeatureCache(), progress)
@@ -275,9 +283,7 @@ def train(
     cache = cache or FeatureCache()
     torch.manual_seed(config.seed)
 
-    dataset_config = DatasetConfig(chunk=config.chunk, rho=config.rho_um, val_episodes=val_episodes)
-    train_set = EpisodeDataset(data, "train", dataset_config)
-    val_set = EpisodeDataset(data, "val", dataset_config)
+    train_set, val_set = _splits(config, data, val_episodes)
     stats = compute_norm_stats(train_set)
     stats.save(run / "norm_stats.json")
     train_targets, val_targets = train_set.targets(), val_set.targets()
