@@ -67,3 +67,42 @@ def test_reproduce_all_methods_trains_side_by_side(tmp_path, monkeypatch):
     assert set(results["table_I_paper_protocol"]) == {*methods, "expert"}
     assert results["table_II"] is not None
     assert "Table II" in (out / "report.md").read_text()
+
+
+def test_stage_markers_record_their_scope(tmp_path, capsys):
+    """A stage finished for one scope is not taken as done for another, and rerunning
+    collect keeps the demonstrations it already has."""
+    out = tmp_path / "out"
+    base = ["reproduce", "--out", str(out), "--stages", "collect"]
+    assert main([*base, "--episodes", "2"]) == 0
+    demos = sorted((out / "demos").glob("episode_*.h5"))
+    stamps = [p.stat().st_mtime_ns for p in demos]
+    marker = json.loads((out / "stages" / "collect.done").read_text())
+    assert marker["scope"] == {"episodes": 2}
+    capsys.readouterr()
+    assert main([*base, "--episodes", "2"]) == 0
+    assert "already done" in capsys.readouterr().out
+    # A marker without a scope (an older version's) is rerun; the demos are kept.
+    marker.pop("scope")
+    (out / "stages" / "collect.done").write_text(json.dumps(marker))
+    assert main([*base, "--episodes", "2"]) == 0
+    assert "keeping the 2 demonstrations" in capsys.readouterr().out
+    assert [p.stat().st_mtime_ns for p in demos] == stamps
+    # Another scope runs the stage again.
+    assert main([*base, "--episodes", "3"]) == 0
+    assert len(list((out / "demos").glob("episode_*.h5"))) == 3
+    assert json.loads((out / "stages" / "collect.done").read_text())["scope"] == {"episodes": 3}
+
+
+def test_train_scope_grows_with_all_methods():
+    import argparse
+
+    from microhook.reproduce import add_parser, stage_scope
+
+    parser = argparse.ArgumentParser()
+    add_parser(parser.add_subparsers())
+    plain = parser.parse_args(["reproduce"])
+    every = parser.parse_args(["reproduce", "--all-methods"])
+    assert stage_scope("train", plain)["methods"] == ["microhookact"]
+    assert "microhookact_cnn" in stage_scope("train", every)["methods"]
+    assert stage_scope("evaluate", plain) != stage_scope("evaluate", every)

@@ -1,8 +1,11 @@
 """``microhook reproduce``: the README's main job, as resumable stages in one directory.
 
 Stages run in order; each writes its outputs and then a ``.done`` marker in
-``OUT/stages/``, so a rerun skips finished stages (``--redo STAGE`` forces one; training
-also resumes inside a stage from its last epoch):
+``OUT/stages/`` that records the stage's scope (the methods, preset and sizes it ran
+for). A rerun skips a stage whose marker has the same scope; a stage finished for
+another scope (say, without ``--all-methods``) runs again and keeps what it can: the
+demonstrations, finished trainings (which resume from their last epoch) and saved
+rollouts. ``--redo STAGE`` forces a stage:
 
 * ``preview``: a contact sheet of the five setups through focus (``setups.png``) and an
   expert rollout video on the Standard setup (``rollout.mp4``);
@@ -58,8 +61,15 @@ def _stage_preview(out: Path, args: argparse.Namespace) -> dict[str, object]:
 
 
 def _stage_collect(out: Path, args: argparse.Namespace) -> dict[str, object]:
-    report = collect(out / "demos", args.episodes, setup="standard", needle="demo")
-    return report.as_dict()
+    demos = out / "demos"
+    previous = demos / "collection.json"
+    if previous.exists():
+        report = json.loads(previous.read_text())
+        files = report.get("files") or []
+        if len(files) == args.episodes and all((demos / name).exists() for name in files):
+            print(f"[collect] keeping the {args.episodes} demonstrations in {demos}")
+            return report
+    return collect(demos, args.episodes, setup="standard", needle="demo").as_dict()
 
 
 BASELINES = ["microhookact_noadapt", "dinov3act", "microact3d", "hlf"]
@@ -67,6 +77,11 @@ BASELINES = ["microhookact_noadapt", "dinov3act", "microact3d", "hlf"]
 
 def methods(args: argparse.Namespace) -> list[str]:
     return ["microhookact", *BASELINES] if args.all_methods else ["microhookact"]
+
+
+def trained_methods(args: argparse.Namespace) -> list[str]:
+    """The methods the train stage trains (``--all-methods`` adds Table II's CNN run)."""
+    return [*methods(args), "microhookact_cnn"] if args.all_methods else methods(args)
 
 
 def method_config(method: str, preset_name: str) -> PolicyConfig:
@@ -109,7 +124,7 @@ def _stage_train(out: Path, args: argparse.Namespace) -> dict[str, object]:
 
     from microhook.train.trainer import prepare_features
 
-    trained = [*methods(args), "microhookact_cnn"] if args.all_methods else methods(args)
+    trained = trained_methods(args)
     # The slowest first, so that the last ones to finish are short (raw-token methods
     # attend over 256 tokens, MicroHookACT over 89, the CNN maps are 7x7).
     slow_first = ["hlf", "dinov3act", "microhookact", "microhookact_noadapt"]
@@ -204,19 +219,45 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
+def stage_scope(name: str, args: argparse.Namespace) -> dict[str, object]:
+    """What a stage's outputs depend on; a marker with another scope is not honoured."""
+    if name == "preview":
+        return {"seed": args.seed}
+    if name == "collect":
+        return {"episodes": args.episodes}
+    if name == "train":
+        return {
+            "preset": args.preset,
+            "methods": trained_methods(args),
+            "epochs": args.epochs,
+            "val_episodes": args.val_episodes,
+        }
+    return {
+        "preset": args.preset,
+        "methods": methods(args),
+        "extended": args.extended,
+        "rollouts_per_setup": args.rollouts_per_setup,
+        "max_cycles": args.max_cycles,
+    }
+
+
 def run(args: argparse.Namespace) -> int:
     out: Path = args.out
     marks = out / "stages"
     marks.mkdir(parents=True, exist_ok=True)
     for name in args.stages:
         done = marks / f"{name}.done"
+        scope = stage_scope(name, args)
         if done.exists() and name not in args.redo:
-            print(f"[{name}] already done ({done})")
-            continue
+            if json.loads(done.read_text()).get("scope") == scope:
+                print(f"[{name}] already done ({done})")
+                continue
+            print(f"[{name}] done before for another scope; running it for {scope}")
         print(f"[{name}] running")
         start = time.perf_counter()
         result = STAGES[name](out, args)
         result["wall_time_s"] = time.perf_counter() - start
+        result["scope"] = scope
         write_json_atomic(done, result)
         print(f"[{name}] done in {result['wall_time_s']:.0f} s")
     return 0
