@@ -142,26 +142,3 @@ def test_attention_dropout_follows_the_config():
         assert rates == {expected}
         # The residual and feed-forward dropout are unchanged.
         assert {m.p for m in model.modules() if isinstance(m, nn.Dropout)} == {0.1}
-
-
-def test_conv_adapter_keeps_the_grid_and_mixes_neighbouring_tokens():
-    torch.manual_seed(0)
-    model = build_model(SMALL.replace(adapter_blocks=1), in_channels=24, grid=(16, 16))
-    feats = torch.zeros(1, 24, 16, 16)
-    base = model.visual.adapter(model.visual.proj(feats))
-    feats[0, :, 5, 5] = 1.0  # one token changes ...
-    changed = (model.visual.adapter(model.visual.proj(feats)) - base).abs().sum(1)[0]
-    assert changed.shape == (16, 16)
-    # ... and so do its neighbours (two 3x3 convolutions reach two cells away), no further.
-    assert changed[5, 7] > 0 and changed[7, 5] > 0
-    assert changed[5, 8] == 0 and changed[9, 9] == 0
-    chunk, visual, _, _ = model(feats)
-    assert chunk.shape == (1, SMALL.chunk, 3) and visual.attention.shape == (1, 16, 16)
-
-
-def test_configs_written_before_the_adapter_read_as_without_it():
-    import json
-
-    data = json.loads(SMALL.to_json())
-    data.pop("adapter_blocks")
-    assert PolicyConfig.from_json(json.dumps(data)).adapter_blocks == 0

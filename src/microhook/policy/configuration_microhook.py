@@ -15,9 +15,6 @@ from pathlib import Path
 from typing import Any, Literal
 
 CONFIG_VERSION = 1
-FIELDS_ADDED_LATER: dict[str, Any] = {"adapter_blocks": 0}
-"""Fields added to version 1 after checkpoints were written, with the value those
-checkpoints were trained with (a config that lacks them is read with these)."""
 Method = Literal["microhookact", "microhookact_noadapt", "dinov3act", "microact3d", "hlf"]
 
 
@@ -52,11 +49,6 @@ class PolicyConfig:
     """D: width of the projected map H, the slot and the transformer."""
     slot_iterations: int = 3
     """L: iterations of the object attention."""
-    adapter_blocks: int = 0
-    """Residual 3x3-convolution blocks after the 1x1 projection of the frozen features
-    to H (0: the projection alone). The paper does not say how the backbone's features
-    become H; the blocks let neighbouring tokens be compared (tip against loop) before
-    the attention, on the map's own grid."""
     global_pool: int = 8
     """Side of the pooled global coarse map (8x8 = 64 tokens)."""
     local_size: int = 11
@@ -141,8 +133,6 @@ class PolicyConfig:
                     f"{source}: field '{key}': unknown to this version of microhook "
                     f"(expected one of {sorted(known)})"
                 )
-        for name, value in FIELDS_ADDED_LATER.items():
-            data.setdefault(name, value)
         missing = [name for name in known if name not in data]
         if missing:
             raise ValueError(f"{source}: field '{missing[0]}': missing")

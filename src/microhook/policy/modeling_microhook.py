@@ -53,21 +53,6 @@ class VisualOutput:
     """(B, 121, D) F_LF before modulation."""
 
 
-class ConvAdapterBlock(nn.Module):
-    """x + conv3x3(relu(conv3x3(x))) at half width: local comparisons on the token grid."""
-
-    def __init__(self, dim: int) -> None:
-        super().__init__()
-        self.body = nn.Sequential(
-            nn.Conv2d(dim, dim // 2, kernel_size=3, padding=1),
-            nn.ReLU(),
-            nn.Conv2d(dim // 2, dim, kernel_size=3, padding=1),
-        )
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x + self.body(x)
-
-
 class MicroHookVisual(nn.Module):
     """Projection, object attention, ACGL and progress modulation (paper II-B to II-D)."""
 
@@ -79,16 +64,13 @@ class MicroHookVisual(nn.Module):
         self.grid = grid
         self.adaptive = adaptive
         self.proj = nn.Conv2d(in_channels, config.dim, kernel_size=1)
-        self.adapter = nn.Sequential(
-            *(ConvAdapterBlock(config.dim) for _ in range(config.adapter_blocks))
-        )
         self.attention = ObjectAttention(config.dim, config.slot_iterations)
         self.acgl = ACGL(config.dim, grid, config.global_pool, config.local_size)
         self.progress = ProgressHead(config.dim)
 
     def forward(self, features: torch.Tensor) -> VisualOutput:
         h, w = self.grid
-        projected = self.adapter(self.proj(features))  # H: (B, D, h, w)
+        projected = self.proj(features)  # H: (B, D, h, w)
         attn, slot = self.attention(projected.flatten(2).transpose(1, 2))
         attentive = projected * attn.view(-1, 1, h, w)  # F = H * A^L
         centroid = attention_centroid(attn, h, w)
