@@ -32,6 +32,9 @@ def test_reproduce_tiny_end_to_end(tmp_path, monkeypatch):
     results = json.loads((out / "results.json").read_text())
     table = results["table_I_paper_protocol"]["microhookact"]
     assert table["overall"]["rollouts"] == 5
+    assert results["training_seconds"]["microhookact"] > 0
+    evaluated = json.loads((out / "stages" / "evaluate.done").read_text())
+    assert set(evaluated["seconds"]) == {"microhookact/paper", "expert/paper"}
     assert set(table) == {
         "standard",
         "hard_position",

@@ -163,6 +163,9 @@ def _stage_evaluate(out: Path, args: argparse.Namespace) -> dict[str, object]:
     results_dir = out / "results"
     results_dir.mkdir(exist_ok=True)
     summary: dict[str, object] = {}
+    # Wall time of the rollouts evaluated in this run (saved ones are not timed again).
+    seconds: dict[str, float] = {}
+    summary["seconds"] = seconds
     specs = {m: ControllerSpec("policy", str(out / "runs" / m)) for m in methods(args)}
     specs["expert"] = ControllerSpec("expert")
     for protocol in protocols:
@@ -177,7 +180,8 @@ def _stage_evaluate(out: Path, args: argparse.Namespace) -> dict[str, object]:
                     spec, protocol, RolloutConfig(max_cycles=args.max_cycles), jobs=jobs
                 )
                 write_json_atomic(path, rollouts)
-                print(f"[evaluate] {name} {protocol}: {time.perf_counter() - start:.0f} s")
+                seconds[f"{name}/{protocol}"] = time.perf_counter() - start
+                print(f"[evaluate] {name} {protocol}: {seconds[f'{name}/{protocol}']:.0f} s")
             summary[f"{name}/{protocol}"] = summarise(rollouts)
     return summary
 

@@ -138,12 +138,16 @@ def write_report(out: Path, methods: list[str], args: argparse.Namespace) -> dic
     rollout_figure(shown.frames, shown.calls, figures / "rollout_attention_progress.png")
 
     table_two = _table_two(out, args) if args.all_methods else None
-    runs = {m: json.loads((out / "runs" / m / "history.json").read_text())[-1] for m in methods}
+    histories = {m: json.loads((out / "runs" / m / "history.json").read_text()) for m in methods}
+    runs = {m: h[-1] for m, h in histories.items()}
+    # Summed over epochs, so a training that was stopped and resumed still counts in full.
+    train_seconds = {m: sum(e["epoch_seconds"] for e in h) for m, h in histories.items()}
     results = {
         "table_I_paper_protocol": paper_tables,
         "table_I_extended": extended,
         "table_II": table_two,
         "final_losses": runs,
+        "training_seconds": train_seconds,
         "machine": {"platform": platform.platform(), "cpus": _cpus()},
     }
     write_json_atomic(out / "results.json", results)
@@ -184,11 +188,14 @@ def write_report(out: Path, methods: list[str], args: argparse.Namespace) -> dic
         "",
         "## Training (final epoch)",
         "",
-        "| method | train loss | val loss | epochs |",
-        "| --- | --- | --- | --- |",
+        "| method | train loss | val loss | epochs | training time (s, sum of epochs) |",
+        "| --- | --- | --- | --- | --- |",
     ]
     for m, h in runs.items():
-        lines.append(f"| {m} | {h['train_loss']:.4f} | {h['val_loss']:.4f} | {h['epoch']} |")
+        lines.append(
+            f"| {m} | {h['train_loss']:.4f} | {h['val_loss']:.4f} | {h['epoch']} "
+            f"| {train_seconds[m]:.0f} |"
+        )
     lines += [
         "",
         "## Figures",
