@@ -94,7 +94,9 @@ def test_stage_markers_record_their_scope(tmp_path, capsys):
     # Another scope runs the stage again.
     assert main([*base, "--episodes", "3"]) == 0
     assert len(list((out / "demos").glob("episode_*.h5"))) == 3
-    assert json.loads((out / "stages" / "collect.done").read_text())["scope"] == {"episodes": 3}
+    final = json.loads((out / "stages" / "collect.done").read_text())
+    assert final["scope"] == {"episodes": 3} and final["runs"] == 3
+    assert final["total_wall_time_s"] > final["wall_time_s"]
 
 
 def test_train_scope_grows_with_all_methods():

@@ -252,8 +252,9 @@ def run(args: argparse.Namespace) -> int:
     for name in args.stages:
         done = marks / f"{name}.done"
         scope = stage_scope(name, args)
-        if done.exists() and name not in args.redo:
-            if json.loads(done.read_text()).get("scope") == scope:
+        before = json.loads(done.read_text()) if done.exists() else None
+        if before is not None and name not in args.redo:
+            if before.get("scope") == scope:
                 print(f"[{name}] already done ({done})")
                 continue
             print(f"[{name}] done before for another scope; running it for {scope}")
@@ -262,6 +263,14 @@ def run(args: argparse.Namespace) -> int:
         result = STAGES[name](out, args)
         result["wall_time_s"] = time.perf_counter() - start
         result["scope"] = scope
+        # An earlier run's finished work is kept (not with --redo), so its time counts too.
+        if before is not None and name not in args.redo:
+            earlier = before.get("total_wall_time_s", before.get("wall_time_s", 0.0))
+            result["total_wall_time_s"] = earlier + result["wall_time_s"]
+            result["runs"] = before.get("runs", 1) + 1
+        else:
+            result["total_wall_time_s"] = result["wall_time_s"]
+            result["runs"] = 1
         write_json_atomic(done, result)
         print(f"[{name}] done in {result['wall_time_s']:.0f} s")
     return 0

@@ -138,7 +138,8 @@ def write_report(out: Path, methods: list[str], args: argparse.Namespace) -> dic
     rollout_figure(shown.frames, shown.calls, figures / "rollout_attention_progress.png")
 
     table_two = _table_two(out, args) if args.all_methods else None
-    histories = {m: json.loads((out / "runs" / m / "history.json").read_text()) for m in methods}
+    trained = [*methods, "microhookact_cnn"] if args.all_methods else methods
+    histories = {m: json.loads((out / "runs" / m / "history.json").read_text()) for m in trained}
     runs = {m: h[-1] for m, h in histories.items()}
     # Summed over epochs, so a training that was stopped and resumed still counts in full.
     train_seconds = {m: sum(e["epoch_seconds"] for e in h) for m, h in histories.items()}
@@ -151,10 +152,11 @@ def write_report(out: Path, methods: list[str], args: argparse.Namespace) -> dic
         "machine": {"platform": platform.platform(), "cpus": _cpus()},
     }
     write_json_atomic(out / "results.json", results)
-    stages = {
-        p.stem: json.loads(p.read_text()).get("wall_time_s")
-        for p in sorted((out / "stages").glob("*.done"))
-    }
+    stages = {}
+    for p in sorted((out / "stages").glob("*.done")):
+        mark = json.loads(p.read_text())
+        total = mark.get("total_wall_time_s", mark.get("wall_time_s"))
+        stages[p.stem] = (total, mark.get("runs", 1))
     lines = [
         "# MicroHook reproduction report",
         "",
@@ -208,8 +210,15 @@ def write_report(out: Path, methods: list[str], args: argparse.Namespace) -> dic
         "",
         "## Wall time per stage (s)",
         "",
+        "Summed over every run of a stage (a stage rerun for a new scope keeps its "
+        "finished work, so its first run's time is part of the cost).",
+        "",
     ]
-    lines += [f"- {name}: {seconds:.0f}" for name, seconds in stages.items() if seconds]
+    lines += [
+        f"- {name}: {seconds:.0f}" + (f" (over {runs} runs of the stage)" if runs > 1 else "")
+        for name, (seconds, runs) in stages.items()
+        if seconds
+    ]
     write_text_atomic(out / "report.md", "\n".join(lines) + "\n")
     return {"report": "report.md", "results": "results.json"}
 
