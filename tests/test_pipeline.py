@@ -50,6 +50,15 @@ def test_reproduce_tiny_end_to_end(tmp_path, monkeypatch):
     # A finished stage is not redone: a second run only reports that.
     assert main(args) == 0
     assert (out / "stages" / "train.done").exists()
+    # Rollouts saved with other settings are not reused; the same ones are.
+    source = json.loads((out / "results" / "microhookact_paper.source.json").read_text())
+    assert source["controller"].startswith("sha256:") and source["max_cycles"] == 12
+    shorter = [*args[: args.index("--max-cycles") + 1], "10", "--stages", "evaluate"]
+    assert main(shorter) == 0
+    evaluated = json.loads((out / "stages" / "evaluate.done").read_text())
+    assert set(evaluated["seconds"]) == {"microhookact/paper", "expert/paper"}
+    assert main([*shorter, "--redo", "evaluate"]) == 0
+    assert json.loads((out / "stages" / "evaluate.done").read_text())["seconds"] == {}
 
 
 def test_reproduce_all_methods_trains_side_by_side(tmp_path, monkeypatch):

@@ -20,6 +20,7 @@ rollouts. ``--redo STAGE`` forces a stage:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from collections.abc import Callable
@@ -27,6 +28,7 @@ from pathlib import Path
 
 from microhook.demo.collect import collect, command_to_camera
 from microhook.demo.expert import ExpertConfig, ScriptedExpert
+from microhook.evaluate.runner import ControllerSpec
 from microhook.evaluate.video import write_video
 from microhook.files import write_json_atomic
 from microhook.policy.configuration_microhook import CNN_BACKBONE, PRESETS, PolicyConfig, preset
@@ -155,9 +157,18 @@ def _stage_train(out: Path, args: argparse.Namespace) -> dict[str, object]:
     return summary
 
 
+def _controller_id(spec: ControllerSpec) -> str:
+    """What saved rollouts were made with: the checkpoint's weights, or the expert."""
+    if spec.kind == "expert":
+        return "scripted expert " + json.dumps(dataclasses.asdict(ExpertConfig()))
+    from microhook.policy.backbones.base import file_sha256
+
+    return "sha256:" + file_sha256(Path(spec.run) / spec.checkpoint / "model.safetensors")
+
+
 def _stage_evaluate(out: Path, args: argparse.Namespace) -> dict[str, object]:
     from microhook.evaluate.rollout import RolloutConfig
-    from microhook.evaluate.runner import ControllerSpec, evaluate, protocol_jobs, summarise
+    from microhook.evaluate.runner import evaluate, protocol_jobs, summarise
 
     protocols = ["paper", "extended"] if args.extended else ["paper"]
     results_dir = out / "results"
@@ -171,7 +182,16 @@ def _stage_evaluate(out: Path, args: argparse.Namespace) -> dict[str, object]:
     for protocol in protocols:
         for name, spec in specs.items():
             path = results_dir / f"{name}_{protocol}.json"
-            if path.exists():
+            record = path.with_suffix(".source.json")
+            source = {
+                "controller": _controller_id(spec),
+                "rollouts_per_setup": args.rollouts_per_setup,
+                "max_cycles": args.max_cycles,
+            }
+            saved = json.loads(record.read_text()) if record.exists() else None
+            if path.exists() and saved is None:
+                print(f"[evaluate] {path}: no source record (an older version); reused")
+            if path.exists() and saved in (None, source):
                 rollouts = json.loads(path.read_text())
             else:
                 start = time.perf_counter()
@@ -180,6 +200,7 @@ def _stage_evaluate(out: Path, args: argparse.Namespace) -> dict[str, object]:
                     spec, protocol, RolloutConfig(max_cycles=args.max_cycles), jobs=jobs
                 )
                 write_json_atomic(path, rollouts)
+                write_json_atomic(record, source)
                 seconds[f"{name}/{protocol}"] = time.perf_counter() - start
                 print(f"[evaluate] {name} {protocol}: {seconds[f'{name}/{protocol}']:.0f} s")
             summary[f"{name}/{protocol}"] = summarise(rollouts)
