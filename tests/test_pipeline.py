@@ -100,11 +100,16 @@ def test_stage_markers_record_their_scope(tmp_path, capsys):
     assert main([*base, "--episodes", "2"]) == 0
     assert "keeping the 2 demonstrations" in capsys.readouterr().out
     assert [p.stat().st_mtime_ns for p in demos] == stamps
+    # So is an unreadable one (a half-written file, say), with a message.
+    (out / "stages" / "collect.done").write_text("{not json")
+    assert main([*base, "--episodes", "2"]) == 0
+    assert "unreadable" in capsys.readouterr().out
+    assert [p.stat().st_mtime_ns for p in demos] == stamps
     # Another scope runs the stage again.
     assert main([*base, "--episodes", "3"]) == 0
     assert len(list((out / "demos").glob("episode_*.h5"))) == 3
     final = json.loads((out / "stages" / "collect.done").read_text())
-    assert final["scope"] == {"episodes": 3} and final["runs"] == 3
+    assert final["scope"] == {"episodes": 3} and final["runs"] == 2
     assert final["total_wall_time_s"] > final["wall_time_s"]
 
 

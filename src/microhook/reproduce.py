@@ -157,6 +157,22 @@ def _stage_train(out: Path, args: argparse.Namespace) -> dict[str, object]:
     return summary
 
 
+def _read_record(path: Path) -> dict[str, object] | None:
+    """A marker or record written by an earlier run; None if absent or unreadable (the
+    work it describes is then redone, which keeps what is finished)."""
+    if not path.exists():
+        return None
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        print(f"[reproduce] {path}: unreadable ({err}); ignoring it")
+        return None
+    if not isinstance(record, dict):
+        print(f"[reproduce] {path}: expected a JSON object; ignoring it")
+        return None
+    return record
+
+
 def _controller_id(spec: ControllerSpec) -> str:
     """What saved rollouts were made with: the checkpoint's weights, or the expert."""
     if spec.kind == "expert":
@@ -188,7 +204,7 @@ def _stage_evaluate(out: Path, args: argparse.Namespace) -> dict[str, object]:
                 "rollouts_per_setup": args.rollouts_per_setup,
                 "max_cycles": args.max_cycles,
             }
-            saved = json.loads(record.read_text()) if record.exists() else None
+            saved = _read_record(record)
             if path.exists() and saved is None:
                 print(f"[evaluate] {path}: no source record (an older version); reused")
             if path.exists() and saved in (None, source):
@@ -273,7 +289,7 @@ def run(args: argparse.Namespace) -> int:
     for name in args.stages:
         done = marks / f"{name}.done"
         scope = stage_scope(name, args)
-        before = json.loads(done.read_text()) if done.exists() else None
+        before = _read_record(done)
         if before is not None and name not in args.redo:
             if before.get("scope") == scope:
                 print(f"[{name}] already done ({done})")
