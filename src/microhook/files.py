@@ -1,5 +1,6 @@
 """Atomic file writes: a temporary file beside the target, then a rename, so a reader
-(or a crash) never sees half a file and an existing good file survives a failed write."""
+(or a crash) never sees half a file and an existing good file survives a failed write;
+and reading back the JSON records that resumable work leaves behind."""
 
 from __future__ import annotations
 
@@ -33,3 +34,20 @@ def write_text_atomic(path: Path, text: str) -> None:
 def write_json_atomic(path: Path, data: Any) -> None:
     """Write ``data`` as indented JSON (NumPy values converted) atomically."""
     write_text_atomic(path, json.dumps(data, indent=2, default=_plain))
+
+
+def read_json_record(path: Path) -> dict[str, Any] | None:
+    """A JSON object an earlier run wrote (a stage marker, say); None if the file is
+    absent or unreadable, with a message naming it, so that the work is redone."""
+    path = Path(path)
+    if not path.exists():
+        return None
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        print(f"{path}: unreadable ({err}); ignoring it")
+        return None
+    if not isinstance(record, dict):
+        print(f"{path}: expected a JSON object; ignoring it")
+        return None
+    return record

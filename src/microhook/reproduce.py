@@ -30,7 +30,7 @@ from microhook.demo.collect import collect, command_to_camera
 from microhook.demo.expert import ExpertConfig, ScriptedExpert
 from microhook.evaluate.runner import ControllerSpec
 from microhook.evaluate.video import write_video
-from microhook.files import write_json_atomic
+from microhook.files import read_json_record, write_json_atomic
 from microhook.policy.configuration_microhook import CNN_BACKBONE, PRESETS, PolicyConfig, preset
 from microhook.sim.config import BUILTIN_SETUPS
 from microhook.sim.env import HookingEnv
@@ -64,9 +64,8 @@ def _stage_preview(out: Path, args: argparse.Namespace) -> dict[str, object]:
 
 def _stage_collect(out: Path, args: argparse.Namespace) -> dict[str, object]:
     demos = out / "demos"
-    previous = demos / "collection.json"
-    if previous.exists():
-        report = json.loads(previous.read_text())
+    report = read_json_record(demos / "collection.json")
+    if report is not None:
         files = report.get("files") or []
         if len(files) == args.episodes and all((demos / name).exists() for name in files):
             print(f"[collect] keeping the {args.episodes} demonstrations in {demos}")
@@ -118,9 +117,9 @@ def _train_job(job: tuple[str, PolicyConfig, Path, int, int, int]) -> dict[str, 
 
 
 def _stage_train(out: Path, args: argparse.Namespace) -> dict[str, object]:
-    """Train every method; with several, the frozen features are cached first (once per
-    backbone), then the trainings run side by side, one single-threaded process per
-    core (a small model does not scale to two threads)."""
+    """Train every method; with several, every config's frozen features are cached first
+    (shared entries are computed once), then the trainings run side by side, one
+    single-threaded process per core (a small model does not scale to two threads)."""
     import multiprocessing as mp
     import os
 
@@ -157,22 +156,6 @@ def _stage_train(out: Path, args: argparse.Namespace) -> dict[str, object]:
     return summary
 
 
-def _read_record(path: Path) -> dict[str, object] | None:
-    """A marker or record written by an earlier run; None if absent or unreadable (the
-    work it describes is then redone, which keeps what is finished)."""
-    if not path.exists():
-        return None
-    try:
-        record = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        print(f"[reproduce] {path}: unreadable ({err}); ignoring it")
-        return None
-    if not isinstance(record, dict):
-        print(f"[reproduce] {path}: expected a JSON object; ignoring it")
-        return None
-    return record
-
-
 def _controller_id(spec: ControllerSpec) -> str:
     """What saved rollouts were made with: the checkpoint's weights, or the expert."""
     if spec.kind == "expert":
@@ -204,7 +187,7 @@ def _stage_evaluate(out: Path, args: argparse.Namespace) -> dict[str, object]:
                 "rollouts_per_setup": args.rollouts_per_setup,
                 "max_cycles": args.max_cycles,
             }
-            saved = _read_record(record)
+            saved = read_json_record(record)
             if path.exists() and saved is None:
                 print(f"[evaluate] {path}: no source record (an older version); reused")
             if path.exists() and saved in (None, source):
@@ -226,7 +209,7 @@ def _stage_evaluate(out: Path, args: argparse.Namespace) -> dict[str, object]:
 def _stage_report(out: Path, args: argparse.Namespace) -> dict[str, object]:
     from microhook.evaluate.figures import write_report
 
-    return write_report(out, methods(args), args)
+    return write_report(out, methods(args), args, trained=trained_methods(args))
 
 
 STAGES: dict[str, Callable[[Path, argparse.Namespace], dict[str, object]]] = {
@@ -289,7 +272,7 @@ def run(args: argparse.Namespace) -> int:
     for name in args.stages:
         done = marks / f"{name}.done"
         scope = stage_scope(name, args)
-        before = _read_record(done)
+        before = read_json_record(done)
         if before is not None and name not in args.redo:
             if before.get("scope") == scope:
                 print(f"[{name}] already done ({done})")

@@ -30,7 +30,7 @@ from microhook.evaluate.report import (
 )
 from microhook.evaluate.rollout import RolloutConfig, rollout
 from microhook.evaluate.runner import PolicyController, summarise
-from microhook.files import write_json_atomic, write_text_atomic
+from microhook.files import read_json_record, write_json_atomic, write_text_atomic
 from microhook.sim.config import load_setup
 from microhook.sim.optics import depth_of_field_um
 
@@ -101,8 +101,11 @@ def _table_two(out: Path, args: argparse.Namespace) -> dict[str, Any]:
     return rows
 
 
-def write_report(out: Path, methods: list[str], args: argparse.Namespace) -> dict[str, Any]:
-    """Write report.md, results.json and the figures into ``out``; returns the summary."""
+def write_report(
+    out: Path, methods: list[str], args: argparse.Namespace, trained: list[str] | None = None
+) -> dict[str, Any]:
+    """Write report.md, results.json and the figures into ``out``; returns the summary.
+    ``trained`` lists the runs of the training table (default: ``methods``)."""
     figures = out / "figures"
     figures.mkdir(exist_ok=True)
     results_dir = out / "results"
@@ -138,7 +141,7 @@ def write_report(out: Path, methods: list[str], args: argparse.Namespace) -> dic
     rollout_figure(shown.frames, shown.calls, figures / "rollout_attention_progress.png")
 
     table_two = _table_two(out, args) if args.all_methods else None
-    trained = [*methods, "microhookact_cnn"] if args.all_methods else methods
+    trained = trained or methods
     histories = {m: json.loads((out / "runs" / m / "history.json").read_text()) for m in trained}
     runs = {m: h[-1] for m, h in histories.items()}
     # Summed over epochs, so a training that was stopped and resumed still counts in full.
@@ -154,7 +157,7 @@ def write_report(out: Path, methods: list[str], args: argparse.Namespace) -> dic
     write_json_atomic(out / "results.json", results)
     stages = {}
     for p in sorted((out / "stages").glob("*.done")):
-        mark = json.loads(p.read_text())
+        mark = read_json_record(p) or {}
         total = mark.get("total_wall_time_s", mark.get("wall_time_s"))
         stages[p.stem] = (total, mark.get("runs", 1))
     lines = [
