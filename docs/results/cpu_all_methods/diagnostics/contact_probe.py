@@ -14,6 +14,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import torch
+from probe import Probe  # this folder's probe.py
 from torch import nn
 
 from microhook.data.feature_cache import FeatureCache
@@ -38,26 +39,6 @@ def near_contact(dataset, features):
                 labels.append((t >= t_thr, depth_C[t] - depth_C[t_thr], t >= t_thr - 8))
     x = torch.from_numpy(np.asarray(features[rows], dtype=np.float32))
     return x, torch.tensor(labels, dtype=torch.float32)
-
-
-class Probe(nn.Module):
-    def __init__(self, channels: int) -> None:
-        super().__init__()
-        self.body = nn.Sequential(
-            nn.Conv2d(channels, 64, 1),
-            nn.ReLU(),
-            nn.Conv2d(64, 64, 3, padding=1),
-            nn.ReLU(),
-            nn.Conv2d(64, 64, 3, padding=1),
-            nn.ReLU(),
-        )
-        self.value = nn.Conv2d(64, 2, 1)
-        self.logit = nn.Conv2d(64, 1, 1)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        z = self.body(x)
-        weights = self.logit(z).flatten(2).softmax(-1)
-        return (self.value(z).flatten(2) * weights).sum(-1)
 
 
 def scores(probe, x, y, depth_median):
