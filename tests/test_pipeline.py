@@ -59,6 +59,14 @@ def test_reproduce_tiny_end_to_end(tmp_path, monkeypatch):
     assert set(evaluated["seconds"]) == {"microhookact/paper", "expert/paper"}
     assert main([*shorter, "--redo", "evaluate"]) == 0
     assert json.loads((out / "stages" / "evaluate.done").read_text())["seconds"] == {}
+    # The trained policy runs under the expert's watch; its report lists every rollout.
+    corrections = tmp_path / "corrections"
+    run = str(out / "runs" / "microhookact")
+    argv = ["correct", run, "--out", str(corrections), "--rollouts", "2", "--workers", "1"]
+    assert main([*argv, "--max-cycles", "40"]) == 0
+    report = json.loads((corrections / "corrections_seed50000.json").read_text())
+    assert [r["seed"] for r in report["rollout_rows"]] == [50_000, 50_001]
+    assert report["saved"] == len(list(corrections.glob("correction_*.h5")))
 
 
 def test_reproduce_all_methods_trains_side_by_side(tmp_path, monkeypatch):

@@ -29,7 +29,7 @@ FORMAT_VERSION = 1
 """Version written by :func:`write_episode`."""
 SUPPORTED_VERSIONS = (1,)
 """Versions :func:`read_episode` understands; any other raises :class:`EpisodeError`."""
-SOURCES = ("sim-expert", "teleop", "real")
+SOURCES = ("sim-expert", "sim-correction", "teleop", "real")
 """Allowed values of ``Episode.source``."""
 COMMAND_FRAME_CAMERA = 0
 """``command_frame`` value of a command expressed in {C} (alignment moves)."""
@@ -38,7 +38,7 @@ COMMAND_FRAME_ROBOT = 1
 ORTHONORMAL_TOL = 1e-6
 """Largest allowed entry of ``|R_CR R_CR^T - I|`` (and of ``|det R_CR - 1|``)."""
 
-Source = Literal["sim-expert", "teleop", "real"]
+Source = Literal["sim-expert", "sim-correction", "teleop", "real"]
 Compression = Literal["gzip", "lzf"]
 PathLike = str | os.PathLike[str]
 
@@ -138,7 +138,9 @@ class Episode:
     needle: str
     """Needle name."""
     source: Source
-    """'sim-expert' (scripted), 'teleop' (human, sim or rig) or 'real' (a policy on a rig)."""
+    """'sim-expert' (scripted), 'sim-correction' (the scripted expert's take-over of a
+    policy rollout, from the take-over on), 'teleop' (human, sim or rig) or 'real' (a
+    policy on a rig)."""
     success: bool
     """Whether the hook succeeded (at least half the tip length through the loop)."""
     outcome: str

@@ -34,7 +34,7 @@ class TakeSummary:
     file: str
     """File name inside the directory."""
     source: str
-    """'sim-expert', 'teleop' or 'real'."""
+    """'sim-expert', 'sim-correction', 'teleop' or 'real'."""
     setup: str
     """Setup (or rig) name."""
     seed: int

@@ -111,6 +111,8 @@ class ScriptedExpert:
         self._seen: deque[dict[str, Any]] = deque(maxlen=config.reaction_delay_cycles + 1)
         self._tip_noise = np.zeros(2)
         self._loop_noise = np.zeros(2)
+        self.last_seen: dict[str, Any] = {}
+        """The (delayed) perception the last command was based on."""
 
     def _perceive(self, info: dict[str, Any]) -> dict[str, Any]:
         """What the operator reads off the current image."""
@@ -159,7 +161,7 @@ class ScriptedExpert:
     def act(self, info: dict[str, Any]) -> Command:
         """The command for this cycle, from what was seen ``reaction_delay`` cycles ago."""
         self._seen.append(self._perceive(info))
-        seen = self._seen[0]
+        seen = self.last_seen = self._seen[0]
         c = self.config
         if self.stage == THREADING or (self.stage == FINE and seen["deflected"]):
             self.stage = THREADING

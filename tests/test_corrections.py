@@ -1,0 +1,109 @@
+"""Expert corrections: the watching expert takes over when the policy goes wrong."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from microhook.data.episode import read_episode, write_episode
+from microhook.data.targets import action_chunks, progress_labels
+from microhook.demo.collect import command_to_camera
+from microhook.demo.corrections import InterventionConfig, correct_rollout
+from microhook.demo.expert import ExpertConfig, ScriptedExpert
+from microhook.sim.contact import SUCCESS
+from microhook.sim.env import HookingEnv
+
+
+class WatchedEnv(HookingEnv):
+    """Keeps the last info so that a scripted test policy can read the ground truth."""
+
+    def reset(self, *args: Any, **kwargs: Any) -> Any:
+        image, self.last_info = super().reset(*args, **kwargs)
+        return image, self.last_info
+
+    def step(self, action: np.ndarray) -> Any:
+        out = super().step(action)
+        self.last_info = out[-1]
+        return out
+
+
+@dataclass
+class _Chunk:
+    chunk: np.ndarray
+
+
+class BlindToContact:
+    """Approaches and aligns like the expert but never sees the rim deflect, so it never
+    switches to threading: the failure the corrections are for."""
+
+    def __init__(self, env: WatchedEnv, seed: int) -> None:
+        self.env, self.seed = env, seed
+        self.config = replace(ExpertConfig(), deflection_cue_um=np.inf)
+
+    def reset(self) -> None:
+        env = self.env
+        self.expert = ScriptedExpert(self.config, env.R_CR, env.setup.optics, self.seed)
+
+    def act(self, image: np.ndarray) -> _Chunk:
+        command = self.expert.act(self.env.last_info)
+        return _Chunk(command_to_camera(self.env, command)[None])
+
+
+class Frozen:
+    """Never moves."""
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, image: np.ndarray) -> _Chunk:
+        return _Chunk(np.zeros((10, 3)))
+
+
+def test_expert_takes_over_at_a_missed_switch_and_its_part_is_a_valid_episode(tmp_path):
+    env = WatchedEnv("standard", needle="demo")
+    config = InterventionConfig(executed_steps=1)
+    result = correct_rollout(BlindToContact(env, seed=3), env, seed=3, config=config)
+    assert result.trigger == "switch"
+    assert result.outcome == SUCCESS
+    episode = result.episode
+    assert episode is not None and episode.source == "sim-correction"
+    # Recorded from the take-over on: the first command already threads, along R's Z.
+    assert episode.threading[0] == 1 and episode.command_frame[0] == 1
+    assert result.takeover_cycle is not None and result.takeover_cycle > 20
+    path = tmp_path / "correction_0000.h5"
+    write_episode(path, episode)
+    loaded = read_episode(path)
+    chunks, mask = action_chunks(loaded.position_R, loaded.R_CR)
+    assert np.isfinite(chunks).all() and mask[0].all()
+    assert progress_labels(loaded.position_R, loaded.threading)[0] == 0.0
+
+
+def test_a_policy_that_does_not_move_is_taken_over_as_stalled():
+    env = HookingEnv("standard", needle="demo")
+    config = InterventionConfig(stall_cycles=6)
+    result = correct_rollout(Frozen(), env, seed=1, config=config)
+    assert result.trigger == "stalled"
+    # The window must fill before a stall is seen, and the expert then drives from there.
+    assert result.takeover_cycle == 6
+    episode = result.episode
+    assert episode is not None and episode.threading[0] == 0
+    assert np.linalg.norm(episode.position_R[-1] - episode.position_R[0]) > 100.0
+
+
+def test_a_policy_that_threads_by_itself_is_not_taken_over():
+    env = WatchedEnv("standard", needle="demo")
+    policy = BlindToContact(env, seed=4)
+    policy.config = ExpertConfig()  # sees the contact and threads as the expert does
+    result = correct_rollout(policy, env, seed=4, config=InterventionConfig(executed_steps=1))
+    assert result.trigger is None and result.episode is None
+    assert result.outcome == SUCCESS
+
+
+def test_no_takeover_leaves_no_episode():
+    env = HookingEnv("standard", needle="demo", max_cycles=5)
+    config = InterventionConfig(stall_cycles=50)
+    result = correct_rollout(Frozen(), env, seed=1, config=config)
+    assert result.trigger is None and result.episode is None
+    assert result.outcome == "time_limit"
