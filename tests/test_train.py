@@ -105,3 +105,29 @@ def test_a_checkpoint_whose_config_does_not_match_is_refused(demos, cache, tmp_p
     (run / "config.json").write_text(json.dumps(config))
     with pytest.raises(ValueError, match="'slot_count'"):
         Policy.load(run)
+
+
+def test_fine_tuning_starts_from_the_runs_weights_and_normalisation(demos, cache, tmp_path):
+    base = tmp_path / "base"
+    train(TINY, demos, base, cache=cache, progress=False, max_epochs=1, val_episodes=1)
+    tuned = tmp_path / "tuned"
+    config = TINY.replace(epochs=1, lr=1e-30)  # a step too small to move the weights
+    train(config, demos, tuned, cache=cache, progress=False, val_episodes=1, init_from=base)
+    a = load_file(base / "best" / "model.safetensors")
+    b = load_file(tuned / "last" / "model.safetensors")
+    for name, tensor in a.items():
+        torch.testing.assert_close(b[name], tensor)
+    assert (tuned / "norm_stats.json").read_text() == (base / "norm_stats.json").read_text()
+    record = json.loads((tuned / "init_from.json").read_text())
+    assert record["run"] == str(base) and record["weights"].startswith("sha256:")
+    # Another model cannot start from these weights.
+    with pytest.raises(ValueError, match="field 'dim'"):
+        train(
+            TINY.replace(dim=48),
+            demos,
+            tmp_path / "x",
+            cache=cache,
+            progress=False,
+            val_episodes=1,
+            init_from=base,
+        )

@@ -46,6 +46,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--resume", action="store_true", help="continue run/last exactly")
     parser.add_argument("--val-episodes", type=int, default=5, help="held-out episodes")
     parser.add_argument(
+        "--init-from",
+        type=Path,
+        default=None,
+        help="fine-tune this trained run (its best weights and normalisation), e.g. on "
+        "demonstrations plus `microhook correct` episodes",
+    )
+    parser.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field"
     )
     parser.set_defaults(func=_train)
@@ -55,7 +62,14 @@ def _train(args: argparse.Namespace) -> int:
     from microhook.train.trainer import train
 
     config = parse_overrides(preset(args.preset).replace(method=args.method), args.set)
-    result = train(config, args.data, args.out, resume=args.resume, val_episodes=args.val_episodes)
+    result = train(
+        config,
+        args.data,
+        args.out,
+        resume=args.resume,
+        val_episodes=args.val_episodes,
+        init_from=args.init_from,
+    )
     final = result.final
     print(
         f"trained {config.method} ({config.preset}) in {result.train_seconds:.0f} s "

@@ -18,6 +18,7 @@ gives the same epoch e+1 as an uninterrupted run.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import multiprocessing as mp
 import os
@@ -223,6 +224,42 @@ def evaluate_loss(
     return {key: value / count for key, value in totals.items()}
 
 
+# Fields that may differ between a run and the run it fine-tunes: the schedule, not the model.
+_SCHEDULE_FIELDS = {
+    "lr",
+    "weight_decay",
+    "batch_size",
+    "epochs",
+    "augment_copies",
+    "grad_clip",
+    "seed",
+}
+
+
+def _initial_weights(init_from: Path, config: PolicyConfig) -> tuple[dict[str, Any], str]:
+    """The best weights of the run ``init_from`` and their SHA-256, after checking that
+    its config builds the same model as ``config``."""
+    from microhook.policy.backbones.base import file_sha256
+
+    saved = PolicyConfig.load(init_from / "config.json")
+    differing = [
+        f.name
+        for f in dataclasses.fields(config)
+        if f.name not in _SCHEDULE_FIELDS and getattr(saved, f.name) != getattr(config, f.name)
+    ]
+    if differing:
+        name = differing[0]
+        raise ValueError(
+            f"{init_from / 'config.json'}: field '{name}': expected {getattr(config, name)!r} "
+            f"(the config being trained), got {getattr(saved, name)!r}; only "
+            f"{sorted(_SCHEDULE_FIELDS)} may differ when fine-tuning"
+        )
+    weights = init_from / "best" / "model.safetensors"
+    if not weights.is_file():
+        raise FileNotFoundError(f"{weights}: no checkpoint to fine-tune from")
+    return load_file(weights), "sha256:" + file_sha256(weights)
+
+
 def _splits(
     config: PolicyConfig, data: Path, val_episodes: int
 ) -> tuple[EpisodeDataset, EpisodeDataset]:
@@ -264,6 +301,7 @@ def train(
     max_epochs: int | None = None,
     val_episodes: int = 5,
     bar_position: int | None = None,
+    init_from: Path | None = None,
 ) -> TrainResult:
     """Train ``config`` on the episodes in ``data`` into the run directory ``run``.
 
@@ -271,6 +309,9 @@ def train(
     the progress bar when several trainings share a terminal; ``resume`` continues
     from ``run/last`` with the saved config, which must equal ``config``. The last
     ``val_episodes`` episodes by file name are the validation split (the paper: 5).
+    ``init_from`` fine-tunes a trained run (a round of ``microhook correct``): its best
+    weights and its normalisation start the training, with a fresh optimizer, and
+    ``run/init_from.json`` records where they came from.
     """
     run = Path(run)
     run.mkdir(parents=True, exist_ok=True)
@@ -284,7 +325,13 @@ def train(
     torch.manual_seed(config.seed)
 
     train_set, val_set = _splits(config, data, val_episodes)
-    stats = compute_norm_stats(train_set)
+    initial = _initial_weights(Path(init_from), config) if init_from is not None else None
+    if initial is not None:
+        stats = NormStats.load(Path(init_from) / "norm_stats.json")
+        record = {"run": str(init_from), "checkpoint": "best", "weights": initial[1]}
+        write_text_atomic(run / "init_from.json", json.dumps(record, indent=2))
+    else:
+        stats = compute_norm_stats(train_set)
     stats.save(run / "norm_stats.json")
     train_targets, val_targets = train_set.targets(), val_set.targets()
 
@@ -304,6 +351,8 @@ def train(
     history: list[dict[str, float]] = []
     first_epoch = 0
     best = float("inf")
+    if initial is not None:
+        model.load_state_dict(initial[0])
     if resume and (run / "last").exists():
         model.load_state_dict(load_file(run / "last" / "model.safetensors"))
         state = torch.load(run / "last" / "state.pt", weights_only=False)
