@@ -7,8 +7,11 @@ import json
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from microhook.data.feature_cache import ArrayFrames, FeatureCache
+from microhook.data.augment import AugmentedFrames, AugmentSpec
+from microhook.data.feature_cache import ArrayFrames, ConcatenatedFeatures, FeatureCache
 from microhook.policy.backbones import Backbone, build_backbone
 
 SIZE = 64
@@ -150,3 +153,38 @@ def test_learnable_backbones_and_bad_frames_are_refused(tmp_path):
 def test_default_root_is_the_user_cache(tmp_path, monkeypatch):
     monkeypatch.setenv("MICROHOOK_CACHE", str(tmp_path))
     assert FeatureCache().root == tmp_path / "features"
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    lengths=st.lists(st.integers(0, 6), min_size=1, max_size=5).filter(lambda n: sum(n) > 0),
+    data=st.data(),
+)
+def test_concatenated_features_index_like_the_stacked_array(lengths, data):
+    rng = np.random.default_rng(len(lengths))
+    parts = [rng.normal(size=(n, 2, 3, 3)).astype(np.float16) for n in lengths]
+    stacked = np.concatenate(parts)
+    joined = ConcatenatedFeatures(parts)
+    rows = np.array(data.draw(st.lists(st.integers(0, len(stacked) - 1), max_size=12)), int)
+    assert len(joined) == len(stacked) and joined.shape == stacked.shape
+    np.testing.assert_array_equal(joined[rows], stacked[rows])
+    np.testing.assert_array_equal(joined[len(stacked) - 1], stacked[-1])
+    np.testing.assert_array_equal(np.asarray(joined), stacked)
+    with pytest.raises(IndexError, match="outside"):
+        joined[np.array([len(stacked)])]
+
+
+def test_concatenated_features_refuse_mismatched_parts():
+    with pytest.raises(ValueError, match="differ"):
+        ConcatenatedFeatures([np.zeros((2, 4, 3, 3)), np.zeros((2, 5, 3, 3))])
+    with pytest.raises(ValueError, match="no feature"):
+        ConcatenatedFeatures([])
+
+
+def test_augmented_copies_differ_between_sources_and_repeat_within_one():
+    first, second = _frames(3, seed=1), _frames(3, seed=2)
+    second.frames[0] = first.frames[0]  # the same image at index 0 of two sources
+    spec = AugmentSpec()
+    a, b = AugmentedFrames(first, spec, 1), AugmentedFrames(second, spec, 1)
+    assert not np.array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[0], AugmentedFrames(first, spec, 1)[0])

@@ -2,6 +2,7 @@
 configs that do not match."""
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -38,17 +39,44 @@ def _splits(demos):
 def test_parallel_feature_workers_match_one_process(demos, cache, tmp_path):
     backbone = backbone_for(TINY)
     train_set, val_set = _splits(demos)
-    sources = feature_sources(train_set, val_set, 1, seed=0)
-    parallel = cached_features(TINY, backbone, sources, cache, progress=False)
+    arrays = feature_sources(train_set, val_set, 1, seed=0)
+    parallel = cached_features(TINY, backbone, arrays, cache, progress=False)
     assert [len(f) for f in parallel] == [len(train_set), len(train_set), len(val_set)]
     serial_cache = FeatureCache(tmp_path / "serial")
-    for (frames, extra), features in zip(sources, parallel, strict=True):
-        serial = serial_cache.get_or_compute(backbone, frames, extra, progress=False)
+    for sources, features in zip(arrays, parallel, strict=True):
+        serial = np.concatenate(
+            [serial_cache.get_or_compute(backbone, f, e, progress=False) for f, e in sources]
+        )
         np.testing.assert_allclose(
-            np.asarray(serial, np.float32), np.asarray(features, np.float32), atol=2e-2
+            serial.astype(np.float32), np.asarray(features, np.float32), atol=2e-2
         )
     # The augmented copy really differs from the clean frames.
     assert not np.allclose(np.asarray(parallel[0]), np.asarray(parallel[1]))
+    # Row i of the clean array is the feature of the dataset's sample i.
+    last = len(train_set) - 1
+    with torch.inference_mode():
+        image = torch.from_numpy(train_set.frame(last)).permute(2, 0, 1)[None]
+        direct = backbone(image).numpy()[0]
+    np.testing.assert_allclose(parallel[0][last].astype(np.float32), direct, atol=2e-2)
+
+
+def test_added_episodes_compute_only_their_own_features(demos, tmp_path):
+    episodes = sorted(demos.glob("episode_*.h5"))
+    data = tmp_path / "data"
+    data.mkdir()
+    for path in (episodes[0], episodes[-1]):  # the last one is the validation episode
+        shutil.copy(path, data / path.name)
+    cache = FeatureCache(tmp_path / "cache")
+    backbone = backbone_for(TINY)
+    before = cached_features(TINY, backbone, feature_sources(*_splits(data), 1, 0), cache, False)
+    entries = set(cache.root.iterdir())
+    assert len(entries) == 3  # clean and augmented training episode, validation episode
+    shutil.copy(episodes[1], data / episodes[1].name)
+    after = cached_features(TINY, backbone, feature_sources(*_splits(data), 1, 0), cache, False)
+    assert len(set(cache.root.iterdir()) - entries) == 2  # only the new episode's two
+    first = len(before[0])
+    np.testing.assert_array_equal(after[0][np.arange(first)], before[0][np.arange(first)])
+    np.testing.assert_array_equal(np.asarray(after[-1]), np.asarray(before[-1]))
 
 
 def test_resume_continues_the_run_exactly(demos, cache, tmp_path):

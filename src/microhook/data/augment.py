@@ -2,8 +2,9 @@
 small scale and translation), applied before the frozen backbone so that each augmented
 copy's features can be cached like any other frames.
 
-An augmented copy is deterministic: frame i of copy c always gets the same transform
-(seeded by ``(seed, copy, i)``), so the cache key (spec + copy index + frames) is honest.
+An augmented copy is deterministic: frame i of copy c of a source always gets the same
+transform (seeded by ``(seed, copy, source hash, i)``), so the cache key (spec + copy
+index + frames) is honest.
 Translation and scale leave the action targets unchanged: the chunk is the needle's
 motion relative to itself, and the tip-loop offset survives a shift of the whole image.
 """
@@ -93,5 +94,7 @@ class AugmentedFrames:
         return {"augment": self.spec.as_dict(), "copy": self.copy, "seed": self.seed}
 
     def __getitem__(self, index: int) -> np.ndarray:
-        rng = np.random.default_rng([self.seed, self.copy, index])
+        # The source's hash in the seed: frame t of two episodes gets different draws.
+        stream = int(self.base.content_hash()[:15], 16)
+        rng = np.random.default_rng([self.seed, self.copy, stream, index])
         return augment(self.base[index], self.spec, rng)

@@ -15,6 +15,10 @@ feature-code version, the frames' content hash and count, the caller's ``key_ext
 (augmentation spec, copy index) and the stored dtype: any change gives a new key, so a
 stale entry is never read (old entries stay until deleted by hand). An entry is written
 in a temporary directory and renamed into place, so readers never see a partial one.
+
+Training caches one entry per episode file (and per augmentation copy), so adding
+episodes to a directory (a round of ``microhook correct``) computes only the new ones;
+:class:`ConcatenatedFeatures` then reads a split's entries as one array.
 """
 
 from __future__ import annotations
@@ -36,7 +40,8 @@ from tqdm import tqdm
 
 from microhook.policy.backbones import Backbone, cache_dir
 
-CACHE_FORMAT = 1
+# 2: one entry per episode, augmentation seeded per source (augment.AugmentedFrames).
+CACHE_FORMAT = 2
 BACKBONE_KEY_FIELDS = ("name", "weights_id", "block", "stride", "input_size", "version")
 
 
@@ -73,6 +78,43 @@ class ArrayFrames:
 
     def __getitem__(self, index: int) -> np.ndarray:
         return self.frames[index]
+
+
+class ConcatenatedFeatures:
+    """Feature arrays (N_i, C, h, w) stacked along the rows without copying them: indexed
+    by an integer or an array of row numbers like the stacked array would be."""
+
+    def __init__(self, parts: list[np.ndarray]) -> None:
+        if not parts:
+            raise ValueError("no feature arrays to concatenate")
+        if len({p.shape[1:] for p in parts}) > 1 or len({p.dtype for p in parts}) > 1:
+            raise ValueError(
+                f"feature arrays differ in shape or dtype: {sorted({p.shape[1:] for p in parts})}"
+            )
+        self.parts = parts
+        self.offsets = np.cumsum([0] + [len(p) for p in parts])
+        self.shape = (int(self.offsets[-1]), *parts[0].shape[1:])
+        self.dtype = parts[0].dtype
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, rows: int | np.ndarray) -> np.ndarray:
+        if np.isscalar(rows):
+            return self[np.array([rows])][0]
+        rows = np.asarray(rows, dtype=np.int64)
+        if rows.size and (rows.min() < 0 or rows.max() >= len(self)):
+            raise IndexError(f"rows outside 0..{len(self) - 1}")
+        part = np.searchsorted(self.offsets, rows, side="right") - 1
+        out = np.empty((len(rows), *self.shape[1:]), dtype=self.dtype)
+        for p in np.unique(part):
+            pick = part == p
+            out[pick] = self.parts[p][rows[pick] - self.offsets[p]]
+        return out
+
+    def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
+        stacked = np.concatenate([np.asarray(p) for p in self.parts])
+        return stacked if dtype is None else stacked.astype(dtype)
 
 
 def _hash_fields(fields: dict[str, Any]) -> str:

@@ -19,6 +19,7 @@ gives the same epoch e+1 as an uninterrupted run.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -35,30 +36,50 @@ from tqdm import tqdm
 
 from microhook.data.augment import AugmentedFrames, AugmentSpec
 from microhook.data.dataset import DatasetConfig, EpisodeDataset, NormStats, compute_norm_stats
-from microhook.data.feature_cache import FeatureCache
+from microhook.data.episode import FrameReader
+from microhook.data.feature_cache import ConcatenatedFeatures, FeatureCache
 from microhook.files import write_text_atomic
 from microhook.policy.backbones import Backbone, build_backbone
 from microhook.policy.configuration_microhook import PolicyConfig
 from microhook.policy.modeling_microhook import build_model
 
 
-class DatasetFrames:
-    """The images of an EpisodeDataset as a feature-cache frames source."""
+class EpisodeFrames:
+    """The images of one episode file as a feature-cache frames source (picklable: the
+    file is opened on first access in each process)."""
 
-    def __init__(self, dataset: EpisodeDataset) -> None:
-        self.dataset = dataset
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self._reader: FrameReader | None = None
         self._hash: str | None = None
 
+    def _frames(self) -> FrameReader:
+        if self._reader is None:
+            self._reader = FrameReader(self.path)
+        return self._reader
+
     def __len__(self) -> int:
-        return len(self.dataset)
+        return len(self._frames())
 
     def content_hash(self) -> str:
         if self._hash is None:
-            self._hash = self.dataset.content_hash()
+            digest = hashlib.sha256()
+            with open(self.path, "rb") as f:
+                for block in iter(lambda: f.read(1 << 22), b""):
+                    digest.update(block)
+            self._hash = digest.hexdigest()
         return self._hash
 
     def __getitem__(self, index: int) -> np.ndarray:
-        return self.dataset.frame(index)
+        return self._frames()[index]
+
+    def close(self) -> None:
+        if self._reader is not None:
+            self._reader.close()
+            self._reader = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"path": self.path, "_reader": None, "_hash": self._hash}
 
 
 def backbone_for(config: PolicyConfig) -> Backbone:
@@ -75,18 +96,24 @@ def backbone_for(config: PolicyConfig) -> Backbone:
     )
 
 
+Source = tuple[Any, dict[str, Any]]
+"""A frames source and its cache key extra."""
+FeatureArray = np.ndarray | ConcatenatedFeatures
+
+
 def feature_sources(
     train_set: EpisodeDataset, val_set: EpisodeDataset, copies: int, seed: int
-) -> list[tuple[Any, dict[str, Any]]]:
-    """(frames, cache key extra) of the clean training frames, their ``copies`` augmented
-    copies, and the clean validation frames, in that order."""
-    clean = DatasetFrames(train_set)
-    sources: list[tuple[Any, dict[str, Any]]] = [(clean, {"augment": None})]
+) -> list[list[Source]]:
+    """Per episode, the sources of the clean training frames, of each of their ``copies``
+    augmented copies, and of the clean validation frames, in that order: one list per
+    feature array that training reads."""
+    clean = [EpisodeFrames(path) for path in train_set.episodes]
+    arrays: list[list[Source]] = [[(frames, {"augment": None}) for frames in clean]]
     for c in range(1, copies + 1):
-        copy = AugmentedFrames(clean, AugmentSpec(), c, seed)
-        sources.append((copy, copy.key_extra()))
-    sources.append((DatasetFrames(val_set), {"augment": None}))
-    return sources
+        augmented = [AugmentedFrames(frames, AugmentSpec(), c, seed) for frames in clean]
+        arrays.append([(frames, frames.key_extra()) for frames in augmented])
+    arrays.append([(EpisodeFrames(path), {"augment": None}) for path in val_set.episodes])
+    return arrays
 
 
 _FEATURE_WORKER: dict[str, Any] = {}
@@ -102,7 +129,7 @@ def _count_done(frames: int) -> None:
         _FEATURE_WORKER["done"].value += frames
 
 
-def _compute_source(job: tuple[Any, dict[str, Any]]) -> None:
+def _compute_source(job: Source) -> None:
     frames, extra = job
     _FEATURE_WORKER["cache"].get_or_compute(
         _FEATURE_WORKER["backbone"], frames, extra, progress=False, on_batch=_count_done
@@ -112,33 +139,45 @@ def _compute_source(job: tuple[Any, dict[str, Any]]) -> None:
 def cached_features(
     config: PolicyConfig,
     backbone: Backbone,
-    sources: list[tuple[Any, dict[str, Any]]],
+    arrays: list[list[Source]],
     cache: FeatureCache,
     progress: bool = True,
-) -> list[np.ndarray]:
-    """Memory-mapped features of every source, computed once into the cache.
+) -> list[ConcatenatedFeatures]:
+    """Features of every list of sources (see :func:`feature_sources`), each list read as
+    one array of its sources' memory-mapped entries; missing entries are computed once.
 
     On a CPU, missing sources are computed in parallel by single-threaded worker
     processes (one per core): a ViT on two cores runs faster as two one-thread
     processes than as one two-thread process, and the augmentation of one source
     overlaps the other's backbone.
     """
-    missing = [job for job in sources if cache.open(cache.key(backbone, *job)) is None]
+    jobs = [job for sources in arrays for job in sources]
+    missing = [job for job in jobs if cache.open(cache.key(backbone, *job)) is None]
     workers = min(len(missing), os.cpu_count() or 1)
-    if workers > 1 and backbone.mean_px.device.type == "cpu":
-        context = mp.get_context("spawn")
-        done = context.Value("q", 0)
-        frames = sum(len(f) for f, _ in missing)
-        with (
-            context.Pool(workers, _init_feature_worker, (config, cache, done)) as pool,
-            tqdm(total=frames, unit="frame", desc="features", disable=not progress) as bar,
-        ):
-            result = pool.map_async(_compute_source, missing, chunksize=1)
-            while not result.ready():
-                result.wait(1.0)
-                bar.update(done.value - bar.n)
-            result.get()  # re-raises a worker's error here
-    return [cache.get_or_compute(backbone, f, extra, progress=progress) for f, extra in sources]
+    total = sum(len(f) for f, _ in missing)
+    with tqdm(total=total, unit="frame", desc="features", disable=not progress) as bar:
+        if workers > 1 and backbone.mean_px.device.type == "cpu":
+            context = mp.get_context("spawn")
+            done = context.Value("q", 0)
+            with context.Pool(workers, _init_feature_worker, (config, cache, done)) as pool:
+                result = pool.map_async(_compute_source, missing, chunksize=1)
+                while not result.ready():
+                    result.wait(1.0)
+                    bar.update(done.value - bar.n)
+                result.get()  # re-raises a worker's error here
+        else:
+            for frames, extra in missing:
+                cache.get_or_compute(backbone, frames, extra, progress=False, on_batch=bar.update)
+    stacked = [
+        ConcatenatedFeatures(
+            [cache.get_or_compute(backbone, f, extra, progress=False) for f, extra in sources]
+        )
+        for sources in arrays
+    ]
+    for frames, _ in jobs:
+        if isinstance(frames, EpisodeFrames):
+            frames.close()
+    return stacked
 
 
 @dataclass
@@ -151,7 +190,7 @@ class Batch:
 
 
 def make_batch(
-    features: list[np.ndarray],
+    features: list[FeatureArray],
     targets: dict[str, np.ndarray],
     stats: NormStats,
     rows: np.ndarray,
@@ -203,7 +242,7 @@ class TrainResult:
 
 def evaluate_loss(
     model: torch.nn.Module,
-    features: np.ndarray,
+    features: FeatureArray,
     targets: dict[str, np.ndarray],
     stats: NormStats,
     batch_size: int,
