@@ -133,3 +133,43 @@ def test_train_scope_grows_with_all_methods():
     assert stage_scope("train", plain)["methods"] == ["microhookact"]
     assert "microhookact_cnn" in stage_scope("train", every)["methods"]
     assert stage_scope("evaluate", plain) != stage_scope("evaluate", every)
+
+
+def test_reproduce_with_corrections_evaluates_the_last_round(tmp_path, monkeypatch):
+    """--corrections 2: each round corrects the previous round's policy, adds the takes
+    to the previous round's data and fine-tunes from it; the last round is evaluated."""
+    from microhook.policy.backbones.base import file_sha256
+
+    monkeypatch.setenv("MICROHOOK_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "out"
+    args = ["reproduce", "--out", str(out), "--episodes", "3", "--epochs", "1",
+            "--val-episodes", "1", "--rollouts-per-setup", "1", "--max-cycles", "40",
+            "--corrections", "2", "--correction-rollouts", "2",
+            "--correction-epochs", "1"]  # fmt: skip
+    stages = ["--stages", "collect", "train", "correct", "evaluate", "report"]
+    assert main([*args, *stages]) == 0
+    rounds = [out / "data" / f"microhookact_round{r}" for r in (1, 2)]
+    for r, data in enumerate(rounds, start=1):
+        assert len(list(data.glob("episode_*.h5"))) == 3
+        record = json.loads((data / "round.json").read_text())
+        previous = "runs/microhookact" if r == 1 else "runs/microhookact_round1"
+        weights = out / previous / "best" / "model.safetensors"
+        assert record["policy"] == previous
+        assert record["controller"] == "sha256:" + file_sha256(weights)
+        report = json.loads((data / f"corrections_seed{50_000 + 1000 * (r - 1)}.json").read_text())
+        assert len(report["rollout_rows"]) == 2
+        init = json.loads((out / "runs" / f"microhookact_round{r}" / "init_from.json").read_text())
+        assert init["run"] == str(out / previous)
+    first, second = ({p.name for p in d.glob("correction_*.h5")} for d in rounds)
+    assert first <= second
+    last = out / "runs" / "microhookact_round2" / "best" / "model.safetensors"
+    source = json.loads((out / "results" / "microhookact_paper.source.json").read_text())
+    assert source["controller"] == "sha256:" + file_sha256(last)
+    results = json.loads((out / "results.json").read_text())
+    assert results["evaluated_runs"]["microhookact"] == "runs/microhookact_round2"
+    report = (out / "report.md").read_text()
+    assert "Not the paper's protocol" in report and "microhookact_round2" in report
+    # Redone, the rounds whose policy has not changed are kept, not made again.
+    stamp = (rounds[0] / "round.json").stat().st_mtime_ns
+    assert main([*args, "--stages", "correct", "--redo", "correct"]) == 0
+    assert (rounds[0] / "round.json").stat().st_mtime_ns == stamp

@@ -11,6 +11,12 @@ rollouts. ``--redo STAGE`` forces a stage:
   expert rollout video on the Standard setup (``rollout.mp4``);
 * ``collect``: the paper's 65 scripted-expert demonstrations (60 train + 5 val);
 * ``train``: MicroHookACT (``--all-methods``: and the four baselines) on the preset;
+* ``correct`` (only with ``--corrections N``; not the paper's protocol): N rounds of
+  data aggregation for every evaluated method alike. Round r runs the method's current
+  policy under the scripted expert's watch (``microhook correct``, the same seeds for
+  every method), adds the expert's take-overs to the training data and fine-tunes the
+  policy on it (``train --init-from``) into ``runs/<method>_round<r>``; the last
+  round's policy is the one evaluated;
 * ``evaluate``: closed-loop rollouts of every trained method on the paper protocol
   (``--extended``: also 50 per setup), the evaluation needle, fixed seeds;
 * ``report``: ``report.md`` with Table I (and II with ``--all-methods``) beside the
@@ -22,6 +28,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
+import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -121,7 +129,6 @@ def _stage_train(out: Path, args: argparse.Namespace) -> dict[str, object]:
     (shared entries are computed once), then the trainings run side by side, one
     single-threaded process per core (a small model does not scale to two threads)."""
     import multiprocessing as mp
-    import os
 
     from microhook.train.trainer import prepare_features
 
@@ -156,6 +163,96 @@ def _stage_train(out: Path, args: argparse.Namespace) -> dict[str, object]:
     return summary
 
 
+def correction_runs(method: str, args: argparse.Namespace) -> list[str]:
+    """The run names of ``method``'s correction rounds (empty without ``--corrections``)."""
+    return [f"{method}_round{r}" for r in range(1, args.corrections + 1)]
+
+
+def policy_run(out: Path, method: str, args: argparse.Namespace) -> Path:
+    """The run evaluated for ``method``: its last correction round, or its training."""
+    return out / "runs" / ([method, *correction_runs(method, args)][-1])
+
+
+def _link_episodes(paths: list[Path], data: Path) -> None:
+    """Fill ``data`` with hard links (copies where links fail) to the episode files."""
+    data.mkdir(parents=True)
+    for path in paths:
+        try:
+            os.link(path, data / path.name)
+        except OSError:
+            shutil.copy2(path, data / path.name)
+
+
+def _correction_round(
+    out: Path, method: str, r: int, args: argparse.Namespace
+) -> dict[str, object]:
+    """Round ``r`` for ``method``: corrections of the previous policy, then fine-tuning.
+    Kept when its record says it was made from the previous policy's current weights."""
+    from microhook.demo.corrections import (
+        CORRECTION_SEED_BASE,
+        InterventionConfig,
+        collect_corrections,
+    )
+    from microhook.train.trainer import train
+
+    previous = out / "runs" / ([method, *correction_runs(method, args)][r - 1])
+    data = out / "data" / f"{method}_round{r}"
+    run = out / "runs" / f"{method}_round{r}"
+    first_seed = CORRECTION_SEED_BASE + 1000 * (r - 1)
+    record_path = data / "round.json"
+    record = {
+        "policy": str(previous.relative_to(out)),
+        "controller": _controller_id(ControllerSpec("policy", str(previous))),
+        "first_seed": first_seed,
+        "rollouts": args.correction_rollouts,
+        "max_cycles": args.max_cycles,
+    }
+    if read_json_record(record_path) != record:
+        # Corrections of other weights (or a round cut off half-way): made again, and
+        # the fine-tuning on them too.
+        shutil.rmtree(data, ignore_errors=True)
+        shutil.rmtree(run, ignore_errors=True)
+        # The demonstrations and every earlier round's corrections (round r-1 has them).
+        episodes = sorted((out / "demos").glob("episode_*.h5"))
+        if r > 1:
+            episodes += sorted((out / "data" / f"{method}_round{r - 1}").glob("correction_*.h5"))
+        _link_episodes(episodes, data)
+        collect_corrections(
+            previous,
+            data,
+            args.correction_rollouts,
+            first_seed=first_seed,
+            config=InterventionConfig(max_cycles=args.max_cycles),
+        )
+        write_json_atomic(record_path, record)
+    report = read_json_record(data / f"corrections_seed{first_seed}.json") or {}
+    config = method_config(method, args.preset).replace(epochs=args.correction_epochs)
+    result = train(
+        config,
+        data,
+        run,
+        resume=(run / "last").exists(),
+        val_episodes=args.val_episodes,
+        init_from=previous,
+    )
+    return {
+        "run": str(run.relative_to(out)),
+        "data": str(data.relative_to(out)),
+        "corrections_saved": report.get("saved"),
+        "triggers": report.get("triggers"),
+        "corrections_seconds": report.get("wall_time_s"),
+        "train_seconds": result.train_seconds,
+        "final": result.final,
+    }
+
+
+def _stage_correct(out: Path, args: argparse.Namespace) -> dict[str, object]:
+    return {
+        method: [_correction_round(out, method, r, args) for r in range(1, args.corrections + 1)]
+        for method in methods(args)
+    }
+
+
 def _controller_id(spec: ControllerSpec) -> str:
     """What saved rollouts were made with: the checkpoint's weights, or the expert."""
     if spec.kind == "expert":
@@ -176,7 +273,7 @@ def _stage_evaluate(out: Path, args: argparse.Namespace) -> dict[str, object]:
     # Wall time of the rollouts evaluated in this run (saved ones are not timed again).
     seconds: dict[str, float] = {}
     summary["seconds"] = seconds
-    specs = {m: ControllerSpec("policy", str(out / "runs" / m)) for m in methods(args)}
+    specs = {m: ControllerSpec("policy", str(policy_run(out, m, args))) for m in methods(args)}
     specs["expert"] = ControllerSpec("expert")
     for protocol in protocols:
         for name, spec in specs.items():
@@ -209,13 +306,17 @@ def _stage_evaluate(out: Path, args: argparse.Namespace) -> dict[str, object]:
 def _stage_report(out: Path, args: argparse.Namespace) -> dict[str, object]:
     from microhook.evaluate.figures import write_report
 
-    return write_report(out, methods(args), args, trained=trained_methods(args))
+    trained = trained_methods(args)
+    trained += [run for m in methods(args) for run in correction_runs(m, args)]
+    evaluated = {m: policy_run(out, m, args) for m in methods(args)}
+    return write_report(out, methods(args), args, trained=trained, evaluated=evaluated)
 
 
 STAGES: dict[str, Callable[[Path, argparse.Namespace], dict[str, object]]] = {
     "preview": _stage_preview,
     "collect": _stage_collect,
     "train": _stage_train,
+    "correct": _stage_correct,
     "evaluate": _stage_evaluate,
     "report": _stage_report,
 }
@@ -231,6 +332,16 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--all-methods", action="store_true", help="also the four baselines and Table II"
     )
     parser.add_argument("--extended", action="store_true", help="also 50 rollouts per setup")
+    variant = parser.add_argument_group("expert corrections (a variant, not the paper's protocol)")
+    variant.add_argument(
+        "--corrections", type=int, default=0, help="rounds of `microhook correct` per method"
+    )
+    variant.add_argument(
+        "--correction-rollouts", type=int, default=40, help="corrected rollouts per round"
+    )
+    variant.add_argument(
+        "--correction-epochs", type=int, default=15, help="fine-tuning epochs per round"
+    )
     smoke = parser.add_argument_group("smoke runs (smaller than the paper; for tests)")
     smoke.add_argument("--epochs", type=int, help="override the preset's epochs")
     smoke.add_argument("--val-episodes", type=int, default=5, help="held-out episodes")
@@ -256,9 +367,23 @@ def stage_scope(name: str, args: argparse.Namespace) -> dict[str, object]:
             "epochs": args.epochs,
             "val_episodes": args.val_episodes,
         }
+    corrections = {
+        "rounds": args.corrections,
+        "rollouts": args.correction_rollouts,
+        "epochs": args.correction_epochs,
+    }
+    if name == "correct":
+        return {
+            "preset": args.preset,
+            "methods": methods(args),
+            "corrections": corrections,
+            "max_cycles": args.max_cycles,
+            "val_episodes": args.val_episodes,
+        }
     return {
         "preset": args.preset,
         "methods": methods(args),
+        "corrections": corrections,
         "extended": args.extended,
         "rollouts_per_setup": args.rollouts_per_setup,
         "max_cycles": args.max_cycles,

@@ -102,10 +102,18 @@ def _table_two(out: Path, args: argparse.Namespace) -> dict[str, Any]:
 
 
 def write_report(
-    out: Path, methods: list[str], args: argparse.Namespace, trained: list[str] | None = None
+    out: Path,
+    methods: list[str],
+    args: argparse.Namespace,
+    trained: list[str] | None = None,
+    evaluated: dict[str, Path] | None = None,
 ) -> dict[str, Any]:
     """Write report.md, results.json and the figures into ``out``; returns the summary.
-    ``trained`` lists the runs of the training table (default: ``methods``)."""
+    ``trained`` lists the runs of the training table (default: ``methods``);
+    ``evaluated`` maps a method to the run its rollouts came from (default
+    ``out/runs/<method>``)."""
+    evaluated = evaluated or {}
+    ours = evaluated.get("microhookact", out / "runs" / "microhookact")
     figures = out / "figures"
     figures.mkdir(exist_ok=True)
     results_dir = out / "results"
@@ -127,9 +135,11 @@ def write_report(
     trajectories_figure(rollouts, figures / "trajectories_C.png")
     demos = [read_episode(p, images=False) for p in episode_paths(out / "demos")]
     demo_paths = [ep.position_R @ ep.R_CR.T for ep in demos[: len(demos) - args.val_episodes]]
-    ours = [np.asarray(r["positions_C"]) for r in rollouts.get("microhookact", [])]
-    aligned_endpoints_figure(demo_paths, ours, figures / "aligned_endpoints.png", "MicroHookACT")
-    controller = PolicyController(str(out / "runs" / "microhookact"), "best")
+    endpoints = [np.asarray(r["positions_C"]) for r in rollouts.get("microhookact", [])]
+    aligned_endpoints_figure(
+        demo_paths, endpoints, figures / "aligned_endpoints.png", "MicroHookACT"
+    )
+    controller = PolicyController(str(ours), "best")
     shown = rollout(
         controller,
         "standard",
@@ -141,6 +151,7 @@ def write_report(
     rollout_figure(shown.frames, shown.calls, figures / "rollout_attention_progress.png")
 
     table_two = _table_two(out, args) if args.all_methods else None
+    rounds = getattr(args, "corrections", 0)
     trained = trained or methods
     histories = {m: json.loads((out / "runs" / m / "history.json").read_text()) for m in trained}
     runs = {m: h[-1] for m, h in histories.items()}
@@ -153,6 +164,8 @@ def write_report(
         "final_losses": runs,
         "training_seconds": train_seconds,
         "machine": {"platform": platform.platform(), "cpus": _cpus()},
+        "evaluated_runs": {m: str(Path(p).relative_to(out)) for m, p in evaluated.items()},
+        "correction_rounds": rounds,
     }
     write_json_atomic(out / "results.json", results)
     stages = {}
@@ -167,6 +180,18 @@ def write_report(
         "in the simulator (the evaluation needle, fixed seeds); the paper's rows are quoted "
         "for comparison only. The scripted expert is the demonstrator, evaluated as a "
         "reference with the same protocol.",
+    ]
+    if rounds:
+        lines += [
+            "",
+            f"**Not the paper's protocol:** every learned method was fine-tuned on {rounds} "
+            "round(s) of expert corrections of its own policy (`reproduce --corrections "
+            f"{rounds}`, `microhook correct`, the same correction seeds for every method), "
+            "and the last round's policy was evaluated. The paper trains on 60 "
+            "demonstrations only. Table II reads the policies trained on the "
+            "demonstrations alone.",
+        ]
+    lines += [
         "",
         "## Table I: success under the five setups (paper protocol: 10 + 4 x 5 rollouts)",
         "",
@@ -201,6 +226,23 @@ def write_report(
             f"| {m} | {h['train_loss']:.4f} | {h['val_loss']:.4f} | {h['epoch']} "
             f"| {train_seconds[m]:.0f} |"
         )
+    if rounds:
+        lines += [
+            "",
+            "## Expert corrections (`microhook correct`, one directory per round under `data/`)",
+            "",
+            "| round's data | policy corrected | rollouts | episodes saved | triggers | time (s) |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
+        for data in sorted((out / "data").glob("*_round*")):
+            record = read_json_record(data / "round.json") or {}
+            reports = sorted(data.glob("corrections_seed*.json"))
+            report = (read_json_record(reports[0]) if reports else None) or {}
+            lines.append(
+                f"| {data.name} | {record.get('policy', '?')} | {report.get('rollouts', '?')} "
+                f"| {report.get('saved', '?')} | {report.get('triggers', '?')} "
+                f"| {report.get('wall_time_s', 0):.0f} |"
+            )
     lines += [
         "",
         "## Figures",
