@@ -63,9 +63,10 @@ def test_reproduce_tiny_end_to_end(tmp_path, monkeypatch):
     corrections = tmp_path / "corrections"
     run = str(out / "runs" / "microhookact")
     argv = ["correct", run, "--out", str(corrections), "--rollouts", "2", "--workers", "1"]
-    assert main([*argv, "--max-cycles", "40"]) == 0
+    assert main([*argv, "--max-cycles", "40", "--set", "misaligned_um=9.5"]) == 0
     report = json.loads((corrections / "corrections_seed50000.json").read_text())
     assert [r["seed"] for r in report["rollout_rows"]] == [50_000, 50_001]
+    assert report["intervention"]["misaligned_um"] == 9.5
     assert report["saved"] == len(list(corrections.glob("correction_*.h5")))
 
 

@@ -40,6 +40,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     correct.add_argument(
         "--max-cycles", type=int, default=None, help="time limit (default: the setup's)"
     )
+    correct.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a take-over rule (an InterventionConfig field), e.g. misaligned_um=1e9",
+    )
     correct.set_defaults(func=_correct)
 
 
@@ -60,6 +67,9 @@ def _collect(args: argparse.Namespace) -> int:
 
 def _correct(args: argparse.Namespace) -> int:
     from microhook.demo.corrections import InterventionConfig, collect_corrections
+    from microhook.overrides import parse_overrides
+
+    rules = parse_overrides(InterventionConfig(max_cycles=args.max_cycles), args.set)
 
     report = collect_corrections(
         args.run,
@@ -68,7 +78,7 @@ def _correct(args: argparse.Namespace) -> int:
         setup=args.setup,
         needle=args.needle,
         first_seed=args.first_seed,
-        config=InterventionConfig(max_cycles=args.max_cycles),
+        config=rules,
         checkpoint=args.checkpoint,
         workers=args.workers,
     ).as_dict()

@@ -3,34 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 from pathlib import Path
-from typing import Any
 
-from microhook.policy.configuration_microhook import PRESETS, PolicyConfig, preset
-
-
-def parse_overrides(config: PolicyConfig, pairs: list[str]) -> PolicyConfig:
-    """Apply ``key=value`` overrides (JSON values, or plain strings) to a config."""
-    fields = {f.name: f for f in dataclasses.fields(config)}
-    changes: dict[str, Any] = {}
-    for pair in pairs:
-        key, sep, raw = pair.partition("=")
-        if not sep or key not in fields:
-            raise ValueError(f"--set {pair!r}: expected KEY=VALUE with KEY one of {sorted(fields)}")
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        current = getattr(config, key)
-        if current is not None and not isinstance(value, type(current)):
-            if isinstance(current, float) and isinstance(value, int):
-                value = float(value)
-            else:
-                raise ValueError(f"--set {key}: expected a {type(current).__name__}, got {raw!r}")
-        changes[key] = value
-    return config.replace(**changes)
+from microhook.overrides import parse_overrides
+from microhook.policy.configuration_microhook import PRESETS, preset
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
