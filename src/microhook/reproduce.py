@@ -163,14 +163,19 @@ def _stage_train(out: Path, args: argparse.Namespace) -> dict[str, object]:
     return summary
 
 
+def round_run(method: str, r: int) -> str:
+    """The run name of ``method`` after ``r`` correction rounds (0: its training)."""
+    return method if r == 0 else f"{method}_round{r}"
+
+
 def correction_runs(method: str, args: argparse.Namespace) -> list[str]:
     """The run names of ``method``'s correction rounds (empty without ``--corrections``)."""
-    return [f"{method}_round{r}" for r in range(1, args.corrections + 1)]
+    return [round_run(method, r) for r in range(1, args.corrections + 1)]
 
 
 def policy_run(out: Path, method: str, args: argparse.Namespace) -> Path:
     """The run evaluated for ``method``: its last correction round, or its training."""
-    return out / "runs" / ([method, *correction_runs(method, args)][-1])
+    return out / "runs" / round_run(method, args.corrections)
 
 
 def _link_episodes(paths: list[Path], data: Path) -> None:
@@ -195,9 +200,9 @@ def _correction_round(
     )
     from microhook.train.trainer import train
 
-    previous = out / "runs" / ([method, *correction_runs(method, args)][r - 1])
-    data = out / "data" / f"{method}_round{r}"
-    run = out / "runs" / f"{method}_round{r}"
+    previous = out / "runs" / round_run(method, r - 1)
+    data = out / "data" / round_run(method, r)
+    run = out / "runs" / round_run(method, r)
     first_seed = CORRECTION_SEED_BASE + 1000 * (r - 1)
     record_path = data / "round.json"
     record = {
@@ -215,7 +220,7 @@ def _correction_round(
         # The demonstrations and every earlier round's corrections (round r-1 has them).
         episodes = sorted((out / "demos").glob("episode_*.h5"))
         if r > 1:
-            episodes += sorted((out / "data" / f"{method}_round{r - 1}").glob("correction_*.h5"))
+            episodes += sorted((out / "data" / round_run(method, r - 1)).glob("correction_*.h5"))
         _link_episodes(episodes, data)
         collect_corrections(
             previous,

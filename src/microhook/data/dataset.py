@@ -10,7 +10,6 @@ directory are sorted by file name; after failed episodes are dropped, the last
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -186,16 +185,6 @@ class EpisodeDataset(Dataset[dict[str, torch.Tensor]]):
             "episode": self._index[:, 0].copy(),
             "frame": self._index[:, 1].copy(),
         }
-
-    def content_hash(self) -> str:
-        """SHA-256 over the split's episode files (names and bytes), for cache keys."""
-        digest = hashlib.sha256(self.split.encode())
-        for path in self.episodes:
-            digest.update(path.name.encode())
-            with open(path, "rb") as f:
-                for block in iter(lambda: f.read(1 << 22), b""):
-                    digest.update(block)
-        return digest.hexdigest()
 
     def valid_actions(self) -> np.ndarray:
         """All unpadded chunk entries of the split, (N, 3) float32 in {C} (um)."""

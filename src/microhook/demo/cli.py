@@ -70,7 +70,6 @@ def _correct(args: argparse.Namespace) -> int:
     from microhook.overrides import parse_overrides
 
     rules = parse_overrides(InterventionConfig(max_cycles=args.max_cycles), args.set)
-
     report = collect_corrections(
         args.run,
         args.out,

@@ -19,7 +19,6 @@ gives the same epoch e+1 as an uninterrupted run.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -40,6 +39,7 @@ from microhook.data.episode import FrameReader
 from microhook.data.feature_cache import ConcatenatedFeatures, FeatureCache
 from microhook.files import write_text_atomic
 from microhook.policy.backbones import Backbone, build_backbone
+from microhook.policy.backbones.base import file_sha256
 from microhook.policy.configuration_microhook import PolicyConfig
 from microhook.policy.modeling_microhook import build_model
 
@@ -51,7 +51,6 @@ class EpisodeFrames:
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
         self._reader: FrameReader | None = None
-        self._hash: str | None = None
 
     def _frames(self) -> FrameReader:
         if self._reader is None:
@@ -62,13 +61,7 @@ class EpisodeFrames:
         return len(self._frames())
 
     def content_hash(self) -> str:
-        if self._hash is None:
-            digest = hashlib.sha256()
-            with open(self.path, "rb") as f:
-                for block in iter(lambda: f.read(1 << 22), b""):
-                    digest.update(block)
-            self._hash = digest.hexdigest()
-        return self._hash
+        return file_sha256(self.path)
 
     def __getitem__(self, index: int) -> np.ndarray:
         return self._frames()[index]
@@ -79,7 +72,7 @@ class EpisodeFrames:
             self._reader = None
 
     def __getstate__(self) -> dict[str, Any]:
-        return {"path": self.path, "_reader": None, "_hash": self._hash}
+        return {"path": self.path, "_reader": None}
 
 
 def backbone_for(config: PolicyConfig) -> Backbone:
@@ -278,8 +271,6 @@ _SCHEDULE_FIELDS = {
 def _initial_weights(init_from: Path, config: PolicyConfig) -> tuple[dict[str, Any], str]:
     """The best weights of the run ``init_from`` and their SHA-256, after checking that
     its config builds the same model as ``config``."""
-    from microhook.policy.backbones.base import file_sha256
-
     saved = PolicyConfig.load(init_from / "config.json")
     differing = [
         f.name

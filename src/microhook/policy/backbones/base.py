@@ -37,7 +37,8 @@ _SHA256_MEMO: dict[tuple[str, int, int], str] = {}
 
 
 def file_sha256(path: Path) -> str:
-    """SHA-256 of a weight file, memoised per (path, size, mtime) within the process."""
+    """SHA-256 of a file (weights, episodes), memoised per (path, size, mtime) within the
+    process."""
     stat = path.stat()
     memo_key = (str(path.resolve()), stat.st_size, stat.st_mtime_ns)
     if memo_key not in _SHA256_MEMO:
