@@ -151,7 +151,8 @@ def test_norm_stats_use_valid_training_entries_only(root: Path, tmp_path: Path) 
 @pytest.mark.parametrize(
     "edit",
     [
-        {"version": 2},
+        {"version": 3},
+        {"action_compand_um": -1.0},
         {"action_std": [1.0, 0.0, 1.0]},
         {"action_mean": [1.0, 2.0]},
         {"progress_mean": None},
@@ -181,3 +182,38 @@ def test_episodes_of_a_split_share_an_image_size(tmp_path: Path) -> None:
     write_episode(tmp_path / "b.h5", approach(1, 5, size=24))
     with pytest.raises(ValueError, match="image size"):
         EpisodeDataset(tmp_path, config=DatasetConfig(val_episodes=0))
+
+
+def test_companded_norm_stats_round_trip_and_weigh_errors_relative_to_the_move(
+    root: Path, tmp_path: Path
+) -> None:
+    ds = EpisodeDataset(root, "train", CONFIG)
+    stats = compute_norm_stats(ds, action_compand_um=5.0)
+    a = ds.valid_actions().astype(np.float64)
+    companded = np.sign(a) * 5.0 * np.log1p(np.abs(a) / 5.0)
+    np.testing.assert_allclose(stats.action_mean, companded.mean(axis=0), rtol=1e-6, atol=1e-9)
+    x = torch.tensor([[-900.0, -12.0, 0.0], [3.0, 40.0, 1000.0]], dtype=torch.float64)
+    torch.testing.assert_close(stats.denormalize_actions(stats.normalize_actions(x)), x)
+    y = np.array([[-900.0, -12.0, 0.5]], dtype=np.float32)
+    np.testing.assert_allclose(stats.denormalize_actions(stats.normalize_actions(y)), y, rtol=1e-5)
+    # A 5 um miss of a 10 um move costs more than a 100 um miss of a 1000 um move.
+    small = stats.normalize_actions(np.array([[0.0, 0.0, 15.0]])) - stats.normalize_actions(
+        np.array([[0.0, 0.0, 10.0]])
+    )
+    large = stats.normalize_actions(np.array([[0.0, 0.0, 1100.0]])) - stats.normalize_actions(
+        np.array([[0.0, 0.0, 1000.0]])
+    )
+    assert abs(small[0, 2]) > 2 * abs(large[0, 2])
+    stats.save(tmp_path / "n.json")
+    assert NormStats.load(tmp_path / "n.json") == stats
+    with pytest.raises(ValueError, match="action_compand_um"):
+        compute_norm_stats(ds, action_compand_um=-1.0)
+
+
+def test_version_1_norm_stats_load_as_linear(tmp_path: Path) -> None:
+    stats = NormStats((0.0, 1.0, 2.0), (1.0, 2.0, 3.0), -1.0, 1.0, 10, 300.0, ("a.h5",))
+    stats.save(tmp_path / "n.json")
+    raw = json.loads((tmp_path / "n.json").read_text())
+    del raw["action_compand_um"]
+    (tmp_path / "n.json").write_text(json.dumps({**raw, "version": 1}))
+    assert NormStats.load(tmp_path / "n.json") == stats

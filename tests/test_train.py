@@ -12,7 +12,7 @@ from safetensors.torch import load_file
 from microhook.data.dataset import DatasetConfig, EpisodeDataset
 from microhook.data.feature_cache import FeatureCache
 from microhook.demo.collect import collect
-from microhook.policy.configuration_microhook import preset
+from microhook.policy.configuration_microhook import PolicyConfig, preset
 from microhook.policy.inference import Policy
 from microhook.train.trainer import backbone_for, cached_features, feature_sources, train
 
@@ -133,6 +133,29 @@ def test_a_checkpoint_whose_config_does_not_match_is_refused(demos, cache, tmp_p
     (run / "config.json").write_text(json.dumps(config))
     with pytest.raises(ValueError, match="'slot_count'"):
         Policy.load(run)
+
+
+def test_companded_actions_train_save_and_act_in_um(demos, cache, tmp_path):
+    run = tmp_path / "run"
+    train(
+        TINY.replace(action_compand_um=5.0),
+        demos,
+        run,
+        cache=cache,
+        progress=False,
+        max_epochs=1,
+        val_episodes=1,
+    )
+    policy = Policy.load(run)
+    assert policy.stats.action_compand_um == 5.0
+    image = EpisodeDataset(demos, "val", DatasetConfig(val_episodes=1)).frame(5)
+    chunk = policy.act(image).chunk
+    assert chunk.shape == (TINY.chunk, 3) and np.isfinite(chunk).all()
+    # A config saved before the field existed loads as the linear normalisation.
+    config = json.loads((run / "config.json").read_text())
+    del config["action_compand_um"]
+    (run / "config.json").write_text(json.dumps(config))
+    assert PolicyConfig.load(run / "config.json").action_compand_um == 0.0
 
 
 def test_fine_tuning_starts_from_the_runs_weights_and_normalisation(demos, cache, tmp_path):

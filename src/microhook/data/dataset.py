@@ -216,6 +216,15 @@ def _affine(x: ArrayT, mean: Any, std: Any, inverse: bool) -> ArrayT:
     return x * s + m if inverse else (x - m) / s
 
 
+def _compand(x: ArrayT, scale: float, inverse: bool) -> ArrayT:
+    """Signed log companding, s log(1 + |x|/s), and its inverse; identity for s = 0."""
+    if scale <= 0:
+        return x
+    lib: Any = torch if isinstance(x, torch.Tensor) else np
+    magnitude = lib.abs(x) / scale
+    return lib.sign(x) * scale * (lib.expm1(magnitude) if inverse else lib.log1p(magnitude))
+
+
 @dataclass(frozen=True)
 class NormStats:
     """Mean and standard deviation of the training targets, for the losses and inference.
@@ -224,6 +233,12 @@ class NormStats:
     the training split; progress statistics over its frames. Standard deviations are
     floored at :attr:`MIN_STD`. Keep the file with the checkpoint: a policy's outputs are
     denormalised with the statistics it was trained with.
+
+    With ``action_compand_um`` s > 0 every action component is first companded,
+    x -> sign(x) s log(1 + |x|/s) (still in um below s), and the statistics are those of
+    the companded values: the L1 loss then weighs a 5 um error in a 10 um fine-alignment
+    chunk like a 100 um error in a 1000 um approach chunk, instead of 100 times less.
+    Files of version 1 predate the field and are linear (s = 0).
     """
 
     action_mean: tuple[float, float, float]
@@ -236,17 +251,21 @@ class NormStats:
     """Progress scale rho of the labels (um)."""
     episodes: tuple[str, ...]
     """File names of the training episodes."""
+    action_compand_um: float = 0.0
+    """Companding scale s of the actions (um); 0: linear."""
 
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
     MIN_STD: ClassVar[float] = 1e-6
 
     def normalize_actions(self, actions: ArrayT) -> ArrayT:
-        """(..., 3) actions in um -> zero mean, unit variance per component."""
-        return _affine(actions, self.action_mean, self.action_std, inverse=False)
+        """(..., 3) actions in um -> companded, then zero mean, unit variance per component."""
+        companded = _compand(actions, self.action_compand_um, inverse=False)
+        return _affine(companded, self.action_mean, self.action_std, inverse=False)
 
     def denormalize_actions(self, actions: ArrayT) -> ArrayT:
         """Inverse of :meth:`normalize_actions`: back to um in {C}."""
-        return _affine(actions, self.action_mean, self.action_std, inverse=True)
+        companded = _affine(actions, self.action_mean, self.action_std, inverse=True)
+        return _compand(companded, self.action_compand_um, inverse=True)
 
     def normalize_progress(self, progress: ArrayT) -> ArrayT:
         """Progress labels -> zero mean, unit variance."""
@@ -280,10 +299,12 @@ class NormStats:
             raise ValueError(f"{path}: not a readable JSON file: {exc}") from exc
         if not isinstance(raw, dict):
             raise ValueError(f"{path}: expected a JSON object, got {type(raw).__name__}")
-        if raw.get("version") != cls.VERSION:
+        if raw.get("version") not in (1, cls.VERSION):
             raise ValueError(
-                f"{path}: field 'version': expected {cls.VERSION}, got {raw.get('version')!r}"
+                f"{path}: field 'version': expected 1 or {cls.VERSION}, got {raw.get('version')!r}"
             )
+        if raw["version"] == 1:
+            raw = {**raw, "action_compand_um": 0.0}
         names = {f.name for f in fields(cls)}
         if set(raw) - {"version"} != names:
             raise ValueError(f"{path}: expected fields {sorted(names)}, got {sorted(raw)}")
@@ -308,6 +329,9 @@ class NormStats:
         episodes = raw["episodes"]
         if not isinstance(episodes, list) or not all(isinstance(e, str) for e in episodes):
             raise ValueError(f"{path}: field 'episodes': expected a list of file names")
+        compand = number("action_compand_um", raw["action_compand_um"])
+        if compand < 0:
+            raise ValueError(f"{path}: field 'action_compand_um': expected >= 0, got {compand}")
         return cls(
             action_mean=triple("action_mean"),
             action_std=triple("action_std", positive=True),
@@ -316,16 +340,21 @@ class NormStats:
             chunk=chunk,
             rho=number("rho", raw["rho"], positive=True),
             episodes=tuple(episodes),
+            action_compand_um=compand,
         )
 
 
-def compute_norm_stats(train: EpisodeDataset) -> NormStats:
-    """Statistics of a training split (refuses a validation split: that would leak it)."""
+def compute_norm_stats(train: EpisodeDataset, action_compand_um: float = 0.0) -> NormStats:
+    """Statistics of a training split (refuses a validation split: that would leak it);
+    ``action_compand_um`` > 0 takes them over companded actions (see :class:`NormStats`)."""
     if train.split != "train":
         raise ValueError(f"norm stats come from the training split, got split {train.split!r}")
+    if action_compand_um < 0:
+        raise ValueError(f"action_compand_um: expected >= 0, got {action_compand_um}")
     actions = train.valid_actions().astype(np.float64)
     if len(actions) == 0:
         raise ValueError(f"{train.root}: the training split has no frame with a future action")
+    actions = _compand(actions, action_compand_um, inverse=False)
     progress = train.progress().astype(np.float64)
     std = np.maximum(actions.std(axis=0), NormStats.MIN_STD)
     mean = actions.mean(axis=0)
@@ -337,4 +366,5 @@ def compute_norm_stats(train: EpisodeDataset) -> NormStats:
         chunk=train.config.chunk,
         rho=train.config.rho,
         episodes=tuple(p.name for p in train.episodes),
+        action_compand_um=float(action_compand_um),
     )

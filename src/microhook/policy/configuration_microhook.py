@@ -102,6 +102,11 @@ class PolicyConfig:
     """Augmented copies per frame whose frozen features are cached (plus the clean one)."""
     grad_clip: float = 10.0
     """Gradient-norm clip."""
+    action_compand_um: float = 0.0
+    """Companding scale s (um) of the action targets before normalisation (0: linear,
+    the paper's eq. 8 as is). With s > 0 the L1 loss weighs errors relative to the size
+    of the move, so that the few-um fine alignment is not drowned by the approach's
+    hundreds of um (data.dataset.NormStats; docs/policy.md)."""
     seed: int = 0
     """Seed of initialisation, sampling and augmentation."""
 
@@ -133,6 +138,8 @@ class PolicyConfig:
                     f"{source}: field '{key}': unknown to this version of microhook "
                     f"(expected one of {sorted(known)})"
                 )
+        for name, default in ADDED_FIELDS.items():
+            data.setdefault(name, default)
         missing = [name for name in known if name not in data]
         if missing:
             raise ValueError(f"{source}: field '{missing[0]}': missing")
@@ -145,6 +152,9 @@ class PolicyConfig:
             raise FileNotFoundError(f"{path}: no policy config (expected config.json of a run)")
         return cls.from_json(path.read_text(), str(path))
 
+
+ADDED_FIELDS: dict[str, Any] = {"action_compand_um": 0.0}
+"""Fields added after config version 1, with the value that reproduces older runs."""
 
 PRESETS: dict[str, PolicyConfig] = {
     # The paper: DINOv3 ViT-B/16, stride 8, 384 px, 47x47 tokens, 6th block; D 256;

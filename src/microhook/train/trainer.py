@@ -361,7 +361,7 @@ def train(
         record = {"run": str(init_from), "checkpoint": "best", "weights": initial[1]}
         write_text_atomic(run / "init_from.json", json.dumps(record, indent=2))
     else:
-        stats = compute_norm_stats(train_set)
+        stats = compute_norm_stats(train_set, config.action_compand_um)
     stats.save(run / "norm_stats.json")
     train_targets, val_targets = train_set.targets(), val_set.targets()
 
