@@ -1,9 +1,11 @@
 """Closed loop near contact: what a policy predicts while the loop deflects.
 
-For two Standard rollouts, per policy call from four calls before the first contact:
-the in-plane loop deflection (um) and the predicted chunk's C-y and C-z at steps 2 and
-10 (um; a threading chunk goes about -4 um in C-y per step).
-Usage: python closed_switch.py RUN
+For Standard rollouts (default seeds 100000 and 100001), per policy call from four
+calls before the first contact: the in-plane loop deflection and its drag down (um),
+the predicted chunk's C-y and C-z at steps 2 and 10 (um; a threading chunk goes about
+-4 um in C-y and +7 um in C-z per step, an approach chunk 0 and +2) and the predicted
+progress p (0 at the first threading command).
+Usage: python closed_switch.py RUN [SEED ...]
 """
 
 import sys
@@ -16,7 +18,7 @@ from microhook.evaluate.runner import PolicyController
 
 def main() -> None:
     controller = PolicyController(sys.argv[1], "best")
-    for seed in (100000, 100001):
+    for seed in [int(s) for s in sys.argv[2:]] or [100000, 100001]:
         result = rollout(controller, "standard", seed, RolloutConfig(), record_calls=True)
         print(seed, result.outcome, len(result.calls), "calls")
         infos = result.infos
@@ -27,9 +29,10 @@ def main() -> None:
             shift = np.asarray(infos[i]["loop_R"]) - rest
             print(
                 f" call {i} contact {int(infos[i]['contact'])}"
-                f" deflection {np.hypot(shift[0], shift[1]):.1f}"
+                f" deflection {np.hypot(shift[0], shift[1]):.1f} drag {shift[2]:.1f}"
                 f" y2 {chunk[1, 1]:.1f} y10 {chunk[9, 1]:.1f}"
                 f" z2 {chunk[1, 2]:.1f} z10 {chunk[9, 2]:.1f}"
+                f" p {result.calls[i].progress:.2f}"
             )
 
 
