@@ -236,8 +236,9 @@ class NormStats:
 
     With ``action_compand_um`` s > 0 every action component is first companded,
     x -> sign(x) s log(1 + |x|/s) (still in um below s), and the statistics are those of
-    the companded values: the L1 loss then weighs a 5 um error in a 10 um fine-alignment
-    chunk like a 100 um error in a 1000 um approach chunk, instead of 100 times less.
+    the companded values: with s = 5 um the L1 loss then weighs a 5 um miss of a 10 um
+    fine-alignment move like a 335 um miss of a 1000 um approach move (linearly, like a
+    5 um miss of it).
     Files of version 1 predate the field and are linear (s = 0).
     """
 
