@@ -138,8 +138,8 @@ class PolicyConfig:
                     f"{source}: field '{key}': unknown to this version of microhook "
                     f"(expected one of {sorted(known)})"
                 )
-        for name, default in ADDED_FIELDS.items():
-            data.setdefault(name, default)
+        for name in ADDED_FIELDS:
+            data.setdefault(name, known[name].default)
         missing = [name for name in known if name not in data]
         if missing:
             raise ValueError(f"{source}: field '{missing[0]}': missing")
@@ -153,8 +153,9 @@ class PolicyConfig:
         return cls.from_json(path.read_text(), str(path))
 
 
-ADDED_FIELDS: dict[str, Any] = {"action_compand_um": 0.0}
-"""Fields added after config version 1, with the value that reproduces older runs."""
+ADDED_FIELDS = ("action_compand_um",)
+"""Fields added after config version 1; a config without them gets their default, which
+reproduces the older runs."""
 
 PRESETS: dict[str, PolicyConfig] = {
     # The paper: DINOv3 ViT-B/16, stride 8, 384 px, 47x47 tokens, 6th block; D 256;
