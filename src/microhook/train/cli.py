@@ -19,7 +19,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--data", type=Path, required=True, help="directory of episodes")
     parser.add_argument("--out", type=Path, required=True, help="run directory")
-    parser.add_argument("--resume", action="store_true", help="continue run/last exactly")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue run/last exactly, with the run's config (--set epochs=N extends it)",
+    )
     parser.add_argument("--val-episodes", type=int, default=5, help="held-out episodes")
     parser.add_argument(
         "--init-from",

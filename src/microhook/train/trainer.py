@@ -268,6 +268,34 @@ _SCHEDULE_FIELDS = {
 }
 
 
+def _check_resumable(saved: PolicyConfig, config: PolicyConfig, config_path: Path) -> None:
+    """A run resumes with its own config; only ``epochs`` may grow, which extends it
+    exactly (the learning rate is constant, so epoch N+1 is the same either way)."""
+    differing = [
+        f.name
+        for f in dataclasses.fields(config)
+        if f.name != "epochs" and getattr(saved, f.name) != getattr(config, f.name)
+    ]
+    if differing:
+        name = differing[0]
+        raise ValueError(
+            f"{config_path}: the run was started with another config: field '{name}' is "
+            f"{getattr(saved, name)!r} there, {getattr(config, name)!r} here; train into a "
+            "new directory (only a larger 'epochs' can continue a run)"
+        )
+    done = _completed_epochs(config_path.parent)
+    if config.epochs < done:
+        raise ValueError(
+            f"{config_path}: field 'epochs': expected at least {done} (the epochs this run "
+            f"has completed), got {config.epochs}"
+        )
+
+
+def _completed_epochs(run: Path) -> int:
+    history = run / "history.json"
+    return len(json.loads(history.read_text())) if history.is_file() else 0
+
+
 def _initial_weights(init_from: Path, config: PolicyConfig) -> tuple[dict[str, Any], str]:
     """The best weights of the run ``init_from`` and their SHA-256, after checking that
     its config builds the same model as ``config``."""
@@ -347,9 +375,7 @@ def train(
     run.mkdir(parents=True, exist_ok=True)
     config_path = run / "config.json"
     if resume:
-        saved = PolicyConfig.load(config_path)
-        if saved != config:
-            raise ValueError(f"{config_path}: the run was started with another config")
+        _check_resumable(PolicyConfig.load(config_path), config, config_path)
     write_text_atomic(config_path, config.to_json())
     cache = cache or FeatureCache()
     torch.manual_seed(config.seed)
