@@ -7,7 +7,7 @@ import torch
 
 from microhook.policy.acgl import ACGL, centred_crop, modulation_weights
 from microhook.policy.act import ACT, kl_divergence
-from microhook.policy.attention import ObjectAttention, attention_centroid
+from microhook.policy.attention import ObjectAttention, attention_centroid, attention_peak
 from microhook.policy.configuration_microhook import PolicyConfig
 from microhook.policy.modeling_microhook import build_model
 
@@ -40,6 +40,26 @@ def test_centroid_of_hand_made_maps():
     c = attention_centroid(maps.view(2, -1), 4, 5)
     torch.testing.assert_close(c[0], torch.tensor([3.5, 1.5]))
     torch.testing.assert_close(c[1], torch.tensor([2.5, 2.0]))
+
+
+def test_peak_of_hand_made_maps():
+    maps = torch.full((2, 4, 5), 0.1)
+    maps[0, 1, 3] = 0.9  # the largest cell, not the centroid of a spread map
+    maps[1, 3, 0] = 0.5
+    c = attention_peak(maps.view(2, -1), 4, 5)
+    torch.testing.assert_close(c, torch.tensor([[3.5, 1.5], [0.5, 3.5]]))
+
+
+def test_crops_follow_the_crop_centre_field():
+    torch.manual_seed(0)
+    features = torch.randn(2, 24, 6, 6)
+    for centre, expected in (("centroid", attention_centroid), ("peak", attention_peak)):
+        model = build_model(SMALL.replace(crop_centre=centre), 24, (6, 6))
+        visual = model.visual(features)
+        attn = visual.attention.view(2, -1)
+        torch.testing.assert_close(visual.centroid, expected(attn, 6, 6))
+    with pytest.raises(ValueError, match=r"crop_centre.*'centroid', 'peak'.*'middle'"):
+        build_model(SMALL.replace(crop_centre="middle"), 24, (6, 6))
 
 
 def test_crop_centred_on_a_cell_is_an_integer_crop():

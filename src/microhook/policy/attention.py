@@ -62,3 +62,12 @@ def attention_centroid(attn: torch.Tensor, height: int, width: int) -> torch.Ten
     x = (maps.sum(dim=1) * xs).sum(dim=1) / total
     y = (maps.sum(dim=2) * ys).sum(dim=1) / total
     return torch.stack([x, y], dim=1)
+
+
+def attention_peak(attn: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """(B, 2) centre (x, y) of the largest cell of (B, H*W) attention maps, in the
+    token units of ``attention_centroid``."""
+    index = attn.view(-1, height * width).argmax(dim=1)
+    x = (index % width).to(attn.dtype) + 0.5
+    y = torch.div(index, width, rounding_mode="floor").to(attn.dtype) + 0.5
+    return torch.stack([x, y], dim=1)

@@ -53,6 +53,10 @@ class PolicyConfig:
     """Side of the pooled global coarse map (8x8 = 64 tokens)."""
     local_size: int = 11
     """Side of the full-resolution local fine crop (11x11 = 121 tokens)."""
+    crop_centre: str = "centroid"
+    """Where the ACGL crops are centred: 'centroid' of the attention map (the paper) or
+    its 'peak' cell (a variant: the centroid of an attention spread over the whole
+    needle lies on its body, docs/policy.md)."""
     tau: float = 0.2
     """Temperature of eq. 7."""
     delta: float = -1.5
@@ -153,7 +157,7 @@ class PolicyConfig:
         return cls.from_json(path.read_text(), str(path))
 
 
-ADDED_FIELDS = ("action_compand_um",)
+ADDED_FIELDS = ("action_compand_um", "crop_centre")
 """Fields added after config version 1; a config without them gets their default, which
 reproduces the older runs."""
 

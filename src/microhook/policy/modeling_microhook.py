@@ -25,7 +25,7 @@ from torch import nn
 
 from microhook.policy.acgl import ACGL, ProgressHead, modulation_weights
 from microhook.policy.act import ACT, kl_divergence
-from microhook.policy.attention import ObjectAttention, attention_centroid
+from microhook.policy.attention import ObjectAttention, attention_centroid, attention_peak
 from microhook.policy.configuration_microhook import PolicyConfig
 
 N_STAGES = 3
@@ -42,7 +42,8 @@ class VisualOutput:
     attention: torch.Tensor | None = None
     """(B, H, W) object attention A^L."""
     centroid: torch.Tensor | None = None
-    """(B, 2) attention centroid (x, y) in token units."""
+    """(B, 2) centre (x, y) of the ACGL crops in token units: the attention centroid
+    (or its peak, ``crop_centre``)."""
     w_global: torch.Tensor | None = None
     """(B,) modulation weight of the global coarse tokens."""
     w_local: torch.Tensor | None = None
@@ -53,6 +54,9 @@ class VisualOutput:
     """(B, 121, D) F_LF before modulation."""
 
 
+CROP_CENTRES = {"centroid": attention_centroid, "peak": attention_peak}
+
+
 class MicroHookVisual(nn.Module):
     """Projection, object attention, ACGL and progress modulation (paper II-B to II-D)."""
 
@@ -60,9 +64,15 @@ class MicroHookVisual(nn.Module):
         self, config: PolicyConfig, in_channels: int, grid: tuple[int, int], adaptive: bool = True
     ) -> None:
         super().__init__()
+        if config.crop_centre not in CROP_CENTRES:
+            raise ValueError(
+                f"config field 'crop_centre': expected one of {sorted(CROP_CENTRES)}, "
+                f"got {config.crop_centre!r}"
+            )
         self.config = config
         self.grid = grid
         self.adaptive = adaptive
+        self.crop_centre = CROP_CENTRES[config.crop_centre]
         self.proj = nn.Conv2d(in_channels, config.dim, kernel_size=1)
         self.attention = ObjectAttention(config.dim, config.slot_iterations)
         self.acgl = ACGL(config.dim, grid, config.global_pool, config.local_size)
@@ -73,7 +83,7 @@ class MicroHookVisual(nn.Module):
         projected = self.proj(features)  # H: (B, D, h, w)
         attn, slot = self.attention(projected.flatten(2).transpose(1, 2))
         attentive = projected * attn.view(-1, 1, h, w)  # F = H * A^L
-        centroid = attention_centroid(attn, h, w)
+        centroid = self.crop_centre(attn, h, w)
         coarse, fine = self.acgl(attentive, centroid)
         progress = self.progress(slot)
         if self.adaptive:
