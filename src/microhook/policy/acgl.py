@@ -1,6 +1,7 @@
 """Attention-centred global-local (ACGL) features and the progress modulation (eq. 7-8).
 
-Both crops are centred on the attention centroid and zero padded beyond the map:
+Both crops are centred on the attention centroid (or its peak, ``crop_centre``) and zero
+padded beyond the map:
 
 * global coarse: a window of F's own size, average-pooled to ``pool x pool`` (64 tokens);
 * local fine: a ``local x local`` window at full resolution (121 tokens).
