@@ -94,43 +94,23 @@ def test_resume_continues_the_run_exactly(demos, cache, tmp_path):
         torch.testing.assert_close(b[name], tensor, rtol=1e-5, atol=1e-6)
 
 
+def _resume(config, demos, cache, run):
+    return train(config, demos, run, cache=cache, progress=False, resume=True, val_episodes=1)
+
+
 def test_resume_with_more_epochs_extends_the_run(demos, cache, tmp_path):
     train(TINY, demos, tmp_path / "r", cache=cache, progress=False, val_episodes=1)
-    longer = train(
-        TINY.replace(epochs=3),
-        demos,
-        tmp_path / "r",
-        cache=cache,
-        progress=False,
-        resume=True,
-        val_episodes=1,
-    )
+    longer = _resume(TINY.replace(epochs=3), demos, cache, tmp_path / "r")
     assert [record["epoch"] for record in longer.history] == [1, 2, 3]
     assert PolicyConfig.load(tmp_path / "r" / "config.json").epochs == 3
     with pytest.raises(ValueError, match="field 'epochs': expected at least 3"):
-        train(
-            TINY,
-            demos,
-            tmp_path / "r",
-            cache=cache,
-            progress=False,
-            resume=True,
-            val_episodes=1,
-        )
+        _resume(TINY, demos, cache, tmp_path / "r")
 
 
 def test_resume_with_another_config_is_refused(demos, cache, tmp_path):
     train(TINY, demos, tmp_path / "r", cache=cache, progress=False, max_epochs=1, val_episodes=1)
     with pytest.raises(ValueError, match="another config: field 'lr'"):
-        train(
-            TINY.replace(lr=1e-3),
-            demos,
-            tmp_path / "r",
-            cache=cache,
-            progress=False,
-            resume=True,
-            val_episodes=1,
-        )
+        _resume(TINY.replace(lr=1e-3), demos, cache, tmp_path / "r")
 
 
 def test_a_loaded_policy_acts_like_the_trained_model(demos, cache, tmp_path):

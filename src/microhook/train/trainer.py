@@ -268,14 +268,19 @@ _SCHEDULE_FIELDS = {
 }
 
 
+def _differing_fields(saved: PolicyConfig, config: PolicyConfig, allowed: set[str]) -> list[str]:
+    """The fields outside ``allowed`` whose values differ between the two configs."""
+    return [
+        f.name
+        for f in dataclasses.fields(config)
+        if f.name not in allowed and getattr(saved, f.name) != getattr(config, f.name)
+    ]
+
+
 def _check_resumable(saved: PolicyConfig, config: PolicyConfig, config_path: Path) -> None:
     """A run resumes with its own config; only ``epochs`` may grow, which extends it
     exactly (the learning rate is constant, so epoch N+1 is the same either way)."""
-    differing = [
-        f.name
-        for f in dataclasses.fields(config)
-        if f.name != "epochs" and getattr(saved, f.name) != getattr(config, f.name)
-    ]
+    differing = _differing_fields(saved, config, {"epochs"})
     if differing:
         name = differing[0]
         raise ValueError(
@@ -300,11 +305,7 @@ def _initial_weights(init_from: Path, config: PolicyConfig) -> tuple[dict[str, A
     """The best weights of the run ``init_from`` and their SHA-256, after checking that
     its config builds the same model as ``config``."""
     saved = PolicyConfig.load(init_from / "config.json")
-    differing = [
-        f.name
-        for f in dataclasses.fields(config)
-        if f.name not in _SCHEDULE_FIELDS and getattr(saved, f.name) != getattr(config, f.name)
-    ]
+    differing = _differing_fields(saved, config, _SCHEDULE_FIELDS)
     if differing:
         name = differing[0]
         raise ValueError(
