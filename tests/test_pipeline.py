@@ -50,6 +50,10 @@ def test_reproduce_tiny_end_to_end(tmp_path, monkeypatch):
     # A finished stage is not redone: a second run only reports that.
     assert main(args) == 0
     assert (out / "stages" / "train.done").exists()
+    # A redone report lists the stages finished before it, not its own earlier time.
+    assert main([*args[: args.index("--stages")], "--stages", "report", "--redo", "report"]) == 0
+    report = (out / "report.md").read_text()
+    assert "- train: " in report and "- report: " not in report
     # Rollouts saved with other settings are not reused; the same ones are.
     source = json.loads((out / "results" / "microhookact_paper.source.json").read_text())
     assert source["controller"].startswith("sha256:") and source["max_cycles"] == 12

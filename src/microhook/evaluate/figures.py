@@ -169,7 +169,10 @@ def write_report(
     }
     write_json_atomic(out / "results.json", results)
     stages = {}
+    # The report stage's own marker is written after this file, so its time is not known here.
     for p in sorted((out / "stages").glob("*.done")):
+        if p.stem == "report":
+            continue
         mark = read_json_record(p) or {}
         total = mark.get("total_wall_time_s", mark.get("wall_time_s"))
         stages[p.stem] = (total, mark.get("runs", 1))
@@ -256,7 +259,8 @@ def write_report(
         "## Wall time per stage (s)",
         "",
         "Summed over every run of a stage (a stage rerun for a new scope keeps its "
-        "finished work, so its first run's time is part of the cost).",
+        "finished work, so its first run's time is part of the cost). The report stage's "
+        "own time is recorded in `stages/report.done`, written after this file.",
         "",
     ]
     lines += [
