@@ -2,9 +2,11 @@
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from microhook.demo.collect import run_expert
-from microhook.demo.expert import ExpertConfig, ScriptedExpert
+from microhook.demo.expert import ExpertConfig, ScriptedExpert, judged_defocus_um
 from microhook.sim.env import HookingEnv
 
 
@@ -65,3 +67,21 @@ def test_slips_show_up_as_in_plane_moves_while_approaching():
     assert quiet_cmd.stage == slip_cmd.stage == 2
     assert np.all(quiet_cmd.delta[:2] == 0.0) and quiet_cmd.delta[2] > 0
     assert np.count_nonzero(slip_cmd.delta[:2]) == 1
+
+
+@given(st.floats(min_value=0.0, max_value=3000.0))
+def test_an_exact_blur_judgement_reads_the_true_defocus(defocus):
+    optics = HookingEnv("standard", needle="demo").setup.optics
+    assert judged_defocus_um(defocus, optics, 0.0) == pytest.approx(defocus, abs=1e-6)
+    assert judged_defocus_um(-defocus, optics, 0.0) == pytest.approx(defocus, abs=1e-6)
+
+
+def test_the_blur_judgement_cannot_place_a_tip_inside_the_depth_of_field():
+    """A 10 % misjudged blur width: far from focus the defocus is off by about 10 %, but
+    near focus, where the PSF is diffraction-limited, the same error spans 0 to ~80 um."""
+    optics = HookingEnv("standard", needle="demo").setup.optics
+    far = [judged_defocus_um(1000.0, optics, e) for e in (-0.1, 0.1)]
+    assert 880 < far[0] < 910 and 1090 < far[1] < 1120
+    near = [judged_defocus_um(30.0, optics, e) for e in (-0.1, 0.1)]
+    assert near[0] == 0.0 and 70 < near[1] < 85
+    assert judged_defocus_um(60.0, optics, 0.1) > judged_defocus_um(60.0, optics, 0.05)

@@ -2,9 +2,11 @@
 
 The expert sees what an operator sees, not the simulator's state: its estimate of the
 tip's image position is noisier the more the tip is defocused (noise correlated from
-cycle to cycle, as a person's misjudgement is), it judges the tip's defocus with a
-relative error, it reacts to what it saw ``reaction_delay_cycles`` ago, and it presses
-keys with fixed increments, sometimes one increment too many, corrected afterwards.
+cycle to cycle, as a person's misjudgement is), it judges the tip's defocus from how
+blurred the tip looks (so within the depth of field, where the blur hardly changes, it
+cannot tell 40 um from 90 um), it reacts to what it saw ``reaction_delay_cycles`` ago,
+and it presses keys with fixed increments, sometimes one increment too many, corrected
+afterwards.
 
 Stages (paper Fig. 2c): 1 coarse alignment in C's XY while the tip is blurred; 2
 approach along C's Z keeping the alignment; 3 fine alignment in small steps and advance
@@ -21,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from microhook.sim.optics import psf_sigma_um
+from microhook.sim.optics import diffraction_sigma_um, psf_sigma_um
 
 COARSE, APPROACH, FINE, THREADING = 1, 2, 3, 4
 
@@ -52,7 +54,7 @@ class ExpertConfig:
     """Stage 3 corrects the alignment beyond this error while it advances."""
     thread_tolerance_um: float = 3.0
     """Threading corrects R's X beyond this error."""
-    fine_defocus_um: float = 45.0
+    fine_defocus_um: float = 60.0
     """Judged defocus below which stage 3 starts."""
     aim_offset_um: float = 0.0
     """Aim point relative to the loop centre along the image's v (negative: the near rim),
@@ -67,8 +69,11 @@ class ExpertConfig:
     """Loop localisation error (in focus)."""
     noise_correlation: float = 0.7
     """Cycle-to-cycle correlation of the localisation errors."""
-    defocus_judgement_error: float = 0.25
-    """Relative error of the judged tip defocus."""
+    blur_judgement_error: float = 0.1
+    """Relative error (std) of the judged blur width of the tip, from which the operator
+    judges its defocus (``judged_defocus_um``). People tell blur widths apart to about
+    10-20 %; near focus the PSF is diffraction-limited, so a 10 % error there spans
+    about 0-90 um of defocus."""
     overshoot_probability: float = 0.12
     """Chance that an in-plane key is pressed once too often."""
     deflection_cue_um: float = 1.0
@@ -82,6 +87,15 @@ class ExpertConfig:
     slip_steps: tuple[int, int] = (1, 3)
     """Range of presses of one slip: medium steps while approaching, fine steps in fine
     alignment."""
+
+
+def judged_defocus_um(defocus_um: float, optics: Any, blur_error: float) -> float:
+    """The |defocus| an operator reads off the tip's blur when they misjudge its width by
+    the relative ``blur_error``: the PSF model inverted (a blur no wider than the
+    in-focus spot reads as 0)."""
+    seen = float(psf_sigma_um(defocus_um, optics)) * (1.0 + blur_error)
+    excess = max(seen**2 - diffraction_sigma_um(optics) ** 2, 0.0)
+    return 2.0 * float(np.sqrt(excess)) / optics.numerical_aperture
 
 
 @dataclass(frozen=True)
@@ -127,12 +141,12 @@ class ScriptedExpert:
         self._loop_noise = rho * self._loop_noise + innovation * self.rng.normal(0, loop_std, 2)
         tip_xy = (self.R_CR @ info["tip_R"])[:2] + self._tip_noise
         loop_xy = (self.R_CR @ info["loop_R"])[:2] + self._loop_noise
-        defocus = abs(info["tip_defocus_um"]) * (
-            1.0 + c.defocus_judgement_error * self.rng.normal()
+        defocus = judged_defocus_um(
+            info["tip_defocus_um"], self.optics, c.blur_judgement_error * self.rng.normal()
         )
         return {
             "error_xy": loop_xy + np.array([0.0, c.aim_offset_um]) - tip_xy,
-            "defocus": abs(defocus),
+            "defocus": defocus,
             "deflected": float(np.linalg.norm(info["deflection_R"])) > c.deflection_cue_um,
         }
 
