@@ -36,6 +36,11 @@ def _splits(demos):
     return EpisodeDataset(demos, "train", config), EpisodeDataset(demos, "val", config)
 
 
+# The cache stores float16: one step is 2^-10 of the value, so a feature near 65 can
+# round 0.03 away from a float32 one computed with other threads.
+FP16 = 2e-3
+
+
 def test_parallel_feature_workers_match_one_process(demos, cache, tmp_path):
     backbone = backbone_for(TINY)
     train_set, val_set = _splits(demos)
@@ -48,7 +53,7 @@ def test_parallel_feature_workers_match_one_process(demos, cache, tmp_path):
             [serial_cache.get_or_compute(backbone, f, e, progress=False) for f, e in sources]
         )
         np.testing.assert_allclose(
-            serial.astype(np.float32), np.asarray(features, np.float32), atol=2e-2
+            serial.astype(np.float32), np.asarray(features, np.float32), atol=2e-2, rtol=FP16
         )
     # The augmented copy really differs from the clean frames.
     assert not np.allclose(np.asarray(parallel[0]), np.asarray(parallel[1]))
@@ -57,7 +62,7 @@ def test_parallel_feature_workers_match_one_process(demos, cache, tmp_path):
     with torch.inference_mode():
         image = torch.from_numpy(train_set.frame(last)).permute(2, 0, 1)[None]
         direct = backbone(image).numpy()[0]
-    np.testing.assert_allclose(parallel[0][last].astype(np.float32), direct, atol=2e-2)
+    np.testing.assert_allclose(parallel[0][last].astype(np.float32), direct, atol=2e-2, rtol=FP16)
 
 
 def test_added_episodes_compute_only_their_own_features(demos, tmp_path):
