@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from microhook.sim.config import OpticsConfig
 from microhook.sim.optics import diffraction_sigma_um, psf_sigma_um
 
 COARSE, APPROACH, FINE, THREADING = 1, 2, 3, 4
@@ -72,8 +73,8 @@ class ExpertConfig:
     blur_judgement_error: float = 0.1
     """Relative error (std) of the judged blur width of the tip, from which the operator
     judges its defocus (``judged_defocus_um``). People tell blur widths apart to about
-    10-20 %; near focus the PSF is diffraction-limited, so a 10 % error there spans
-    about 0-90 um of defocus."""
+    10-20 %; near focus the PSF is diffraction-limited, so a 10 % error there makes a
+    tip in focus read anywhere from 0 to 70 um."""
     overshoot_probability: float = 0.12
     """Chance that an in-plane key is pressed once too often."""
     deflection_cue_um: float = 1.0
@@ -89,7 +90,7 @@ class ExpertConfig:
     alignment."""
 
 
-def judged_defocus_um(defocus_um: float, optics: Any, blur_error: float) -> float:
+def judged_defocus_um(defocus_um: float, optics: OpticsConfig, blur_error: float) -> float:
     """The |defocus| an operator reads off the tip's blur when they misjudge its width by
     the relative ``blur_error``: the PSF model inverted (a blur no wider than the
     in-focus spot reads as 0)."""
