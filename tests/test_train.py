@@ -36,8 +36,8 @@ def _splits(demos):
     return EpisodeDataset(demos, "train", config), EpisodeDataset(demos, "val", config)
 
 
-# The cache stores float16: one step is 2^-10 of the value, so a feature near 65 can
-# round 0.03 away from a float32 one computed with other threads.
+# The cache stores float16 (steps of up to 2^-10 of the value): a feature near 65 computed
+# in another batch rounded 0.026 away from the float32 one, over the absolute tolerance.
 FP16 = 2e-3
 
 

@@ -4,13 +4,15 @@ A Monte Carlo of stage 2 alone, on the optics' PSF model: the tip starts 600-250
 above focus and moves by the expert's C-z steps (100, 50 or 15 um by the judged
 defocus) until the judged defocus is below the stage-3 threshold. Prints the true depth
 at which the creep starts (median, 5th and 95th percentile) and the share of takes still
-in stage 2 within 5 um of focus. Usage: python creep_onset.py
+in stage 2 within 5 um of focus; first, how much wider than in focus the tip's PSF is at
+a few depths. Usage: python creep_onset.py
 """
 
 import numpy as np
 
 from microhook.demo.expert import ExpertConfig, judged_defocus_um
 from microhook.sim.env import HookingEnv
+from microhook.sim.optics import psf_sigma_um
 
 
 def onsets(judge, threshold: float, rng: np.random.Generator, takes: int = 4000):
@@ -28,6 +30,10 @@ def onsets(judge, threshold: float, rng: np.random.Generator, takes: int = 4000)
 
 def main() -> None:
     optics = HookingEnv("standard", needle="demo").setup.optics
+    in_focus = float(psf_sigma_um(0.0, optics))
+    for depth in (25, 45, 88, 100):
+        wider = float(psf_sigma_um(depth, optics)) / in_focus - 1
+        print(f"PSF at {depth} um from focus: {wider:.1%} wider than in focus")
     rng = np.random.default_rng(0)
     c = ExpertConfig()
     rules = {
