@@ -111,6 +111,14 @@ class PolicyConfig:
     the paper's eq. 8 as is). With s > 0 the L1 loss weighs errors relative to the size
     of the move, so that the few-um fine alignment is not drowned by the approach's
     hundreds of um (data.dataset.NormStats; docs/policy.md)."""
+    switch_repeats: int = 0
+    """Extra times each training frame within ``switch_window`` frames of the switch to
+    threading (t_thr) enters an epoch's sample order, which is then cut back to the
+    split's size (an epoch costs the same). 0: every frame once, as in the paper. The
+    switch is a few frames of each demonstration and must come within a cycle or two
+    (docs/simulator.md), so a deviation may weigh it more (docs/policy.md)."""
+    switch_window: int = 3
+    """Half-width (frames) of the neighbourhood of t_thr that ``switch_repeats`` weighs."""
     seed: int = 0
     """Seed of initialisation, sampling and augmentation."""
 
@@ -157,7 +165,7 @@ class PolicyConfig:
         return cls.from_json(path.read_text(), str(path))
 
 
-ADDED_FIELDS = ("action_compand_um", "crop_centre")
+ADDED_FIELDS = ("action_compand_um", "crop_centre", "switch_repeats", "switch_window")
 """Fields added after config version 1; a config without them gets their default, which
 reproduces the older runs."""
 

@@ -37,6 +37,7 @@ from microhook.data.augment import AugmentedFrames, AugmentSpec
 from microhook.data.dataset import DatasetConfig, EpisodeDataset, NormStats, compute_norm_stats
 from microhook.data.episode import FrameReader
 from microhook.data.feature_cache import ConcatenatedFeatures, FeatureCache
+from microhook.data.targets import frames_from_switch
 from microhook.files import write_text_atomic
 from microhook.policy.backbones import Backbone, build_backbone
 from microhook.policy.backbones.base import file_sha256
@@ -205,6 +206,20 @@ def make_batch(
     )
 
 
+def epoch_order(
+    n: int, emphasised: np.ndarray, repeats: int, rng: np.random.Generator
+) -> np.ndarray:
+    """One epoch's sample order: a shuffle of the ``n`` rows plus ``repeats`` more copies
+    of the ``emphasised`` rows, cut back to ``n`` rows so that an epoch costs the same
+    whatever the emphasis. ``repeats`` 0 is the plain permutation."""
+    if repeats < 0:
+        raise ValueError(f"switch_repeats: expected >= 0, got {repeats}")
+    if repeats == 0 or emphasised.size == 0:
+        return rng.permutation(n)
+    pool = np.concatenate([np.arange(n), np.repeat(emphasised, repeats)])
+    return rng.permutation(pool)[:n]
+
+
 def _save_checkpoint(directory: Path, model: torch.nn.Module, state: dict[str, Any]) -> None:
     """Write model + training state into ``directory`` atomically (temp dir, rename)."""
     tmp = directory.with_name(f".{directory.name}.tmp")
@@ -264,6 +279,8 @@ _SCHEDULE_FIELDS = {
     "epochs",
     "augment_copies",
     "grad_clip",
+    "switch_repeats",
+    "switch_window",
     "seed",
 }
 
@@ -420,6 +437,10 @@ def train(
 
     writer = SummaryWriter(str(run / "tb"))
     n = len(train_targets["progress"])
+    to_switch = frames_from_switch(
+        train_targets["episode"], train_targets["frame"], train_targets["threading"]
+    )
+    near_switch = np.flatnonzero(np.abs(to_switch) <= config.switch_window)
     steps_per_epoch = (n + config.batch_size - 1) // config.batch_size
     last_epoch = config.epochs if max_epochs is None else min(config.epochs, max_epochs)
     train_start = time.perf_counter()
@@ -428,7 +449,7 @@ def train(
         model.train()
         rng = np.random.default_rng([config.seed, epoch])
         torch.manual_seed(config.seed * 100_003 + epoch)
-        order = rng.permutation(n)
+        order = epoch_order(n, near_switch, config.switch_repeats, rng)
         copies = rng.integers(0, len(train_features), size=n)
         sums: dict[str, float] = {}
         bar = tqdm(
