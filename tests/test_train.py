@@ -14,7 +14,13 @@ from microhook.data.feature_cache import FeatureCache
 from microhook.demo.collect import collect
 from microhook.policy.configuration_microhook import PolicyConfig, preset
 from microhook.policy.inference import Policy
-from microhook.train.trainer import backbone_for, cached_features, feature_sources, train
+from microhook.train.trainer import (
+    backbone_for,
+    cached_features,
+    epoch_order,
+    feature_sources,
+    train,
+)
 
 TINY = preset("cpu").replace(dim=32, feedforward=64, heads=4, epochs=2, batch_size=16)
 
@@ -166,6 +172,37 @@ def test_companded_actions_train_save_and_act_in_um(demos, cache, tmp_path):
     del config["action_compand_um"]
     (run / "config.json").write_text(json.dumps(config))
     assert PolicyConfig.load(run / "config.json").action_compand_um == 0.0
+
+
+def test_epoch_order_without_emphasis_is_the_plain_shuffle():
+    plain = np.random.default_rng(3).permutation(50)
+    emphasised = np.array([1, 2, 3])
+    np.testing.assert_array_equal(epoch_order(50, emphasised, 0, np.random.default_rng(3)), plain)
+
+
+def test_epoch_order_weighs_the_emphasised_rows_at_the_same_length():
+    emphasised = np.arange(10)
+    counts = np.zeros(100)
+    for seed in range(200):
+        order = epoch_order(100, emphasised, 4, np.random.default_rng(seed))
+        assert order.shape == (100,) and order.min() >= 0 and order.max() < 100
+        counts += np.bincount(order, minlength=100)
+    # Pool of 100 + 40 rows cut to 100: an emphasised row 5/1.4, any other 1/1.4 per epoch.
+    assert counts[:10].mean() / 200 == pytest.approx(5 / 1.4, rel=0.05)
+    assert counts[10:].mean() / 200 == pytest.approx(1 / 1.4, rel=0.05)
+    with pytest.raises(ValueError, match="switch_repeats"):
+        epoch_order(100, emphasised, -1, np.random.default_rng(0))
+
+
+def test_switch_repeats_changes_what_an_epoch_trains_on(demos, cache, tmp_path):
+    losses = {}
+    for repeats in (0, 4):
+        run = tmp_path / f"repeats{repeats}"
+        config = TINY.replace(switch_repeats=repeats, switch_window=2)
+        train(config, demos, run, cache=cache, progress=False, max_epochs=1, val_episodes=1)
+        assert PolicyConfig.load(run / "config.json").switch_repeats == repeats
+        losses[repeats] = json.loads((run / "history.json").read_text())[0]["train_loss"]
+    assert losses[0] != losses[4]
 
 
 def test_fine_tuning_starts_from_the_runs_weights_and_normalisation(demos, cache, tmp_path):
