@@ -203,6 +203,10 @@ def test_switch_repeats_changes_what_an_epoch_trains_on(demos, cache, tmp_path):
         assert PolicyConfig.load(run / "config.json").switch_repeats == repeats
         losses[repeats] = json.loads((run / "history.json").read_text())[0]["train_loss"]
     assert losses[0] != losses[4]
+    for field in ("switch_repeats", "switch_window"):
+        with pytest.raises(ValueError, match=field):
+            train(TINY.replace(**{field: -1}), demos, tmp_path / "bad", cache=cache)
+        assert not (tmp_path / "bad").exists()  # refused before anything is written
 
 
 def test_fine_tuning_starts_from_the_runs_weights_and_normalisation(demos, cache, tmp_path):

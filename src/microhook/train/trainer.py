@@ -390,6 +390,9 @@ def train(
     ``run/init_from.json`` records where they came from.
     """
     run = Path(run)
+    for name in ("switch_repeats", "switch_window"):
+        if getattr(config, name) < 0:
+            raise ValueError(f"config field '{name}': expected >= 0, got {getattr(config, name)}")
     run.mkdir(parents=True, exist_ok=True)
     config_path = run / "config.json"
     if resume:
