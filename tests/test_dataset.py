@@ -106,6 +106,17 @@ def test_samples(root: Path) -> None:
     ds.close()
 
 
+def test_targets_count_frames_from_each_episodes_switch(root: Path) -> None:
+    ds = EpisodeDataset(root, "train", CONFIG)
+    targets = ds.targets()
+    for e in range(len(ds.episodes)):
+        rows = targets["episode"] == e
+        t_thr = int(np.flatnonzero(targets["threading"][rows] == 1)[0])
+        np.testing.assert_array_equal(targets["from_switch"][rows], targets["frame"][rows] - t_thr)
+    assert (targets["from_switch"] == 0).sum() == len(ds.episodes)
+    ds.close()
+
+
 def test_val_split_and_dataloader_workers(root: Path) -> None:
     ds = EpisodeDataset(root, "val", CONFIG)
     assert [p.name for p in ds.episodes] == ["ep_5.h5", "ep_6.h5"] and len(ds) == 17

@@ -133,26 +133,14 @@ def test_stage_labels_when_threading_starts_at_once() -> None:
     np.testing.assert_array_equal(stage_labels(pos, np.ones(3, np.uint8)), [2, 2, 2])
 
 
-def test_frames_from_switch_counts_from_each_episodes_first_threading_frame() -> None:
-    episode = np.array([0, 0, 0, 0, 1, 1, 1])
-    frame = np.array([0, 1, 2, 3, 0, 1, 2])
-    threading = np.array([0, 1, 1, 0, 0, 0, 1])  # episode 0's flag dips later: first wins
-    out = frames_from_switch(episode, frame, threading)
-    np.testing.assert_array_equal(out, [-1, 0, 1, 2, -2, -1, 0])
-
-
-def test_frames_from_switch_in_shuffled_sample_order() -> None:
-    rng = np.random.default_rng(0)
-    episode = np.repeat([0, 1], 5)
-    frame = np.tile(np.arange(5), 2)
-    threading = (frame >= np.where(episode == 0, 2, 4)).astype(int)
-    order = rng.permutation(10)
-    out = frames_from_switch(episode[order], frame[order], threading[order])
-    np.testing.assert_array_equal(out, (frame - np.where(episode == 0, 2, 4))[order])
+def test_frames_from_switch_counts_from_the_first_threading_frame() -> None:
+    # The flag dips later: the first threading frame is t_thr.
+    np.testing.assert_array_equal(frames_from_switch(np.array([0, 1, 1, 0])), [-1, 0, 1, 2])
+    np.testing.assert_array_equal(frames_from_switch(np.array([0, 0, 1])), [-2, -1, 0])
 
 
 def test_frames_from_switch_rejects_an_episode_that_never_threads() -> None:
-    with pytest.raises(ValueError, match="episode 1"):
-        frames_from_switch(np.array([0, 1]), np.array([0, 0]), np.array([1, 0]))
-    with pytest.raises(ValueError, match="equal"):
-        frames_from_switch(np.array([0, 1]), np.array([0]), np.array([1, 0]))
+    with pytest.raises(ValueError, match="never reached threading"):
+        frames_from_switch(np.array([0, 0]))
+    with pytest.raises(ValueError, match="shape"):
+        frames_from_switch(np.array([[0, 1], [1, 0]]))

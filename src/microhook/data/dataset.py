@@ -34,6 +34,7 @@ from microhook.data.targets import (
     FINE_DISTANCE_RHO,
     RHO_UM,
     action_chunks,
+    frames_from_switch,
     progress_labels,
     stage_labels,
 )
@@ -91,6 +92,7 @@ class _Targets:
     progress: np.ndarray
     threading: np.ndarray
     stage: np.ndarray
+    from_switch: np.ndarray
 
 
 def _targets(path: Path, config: DatasetConfig) -> _Targets:
@@ -98,10 +100,11 @@ def _targets(path: Path, config: DatasetConfig) -> _Targets:
     try:
         progress = progress_labels(ep.position_R, ep.threading, config.rho)
         stage = stage_labels(ep.position_R, ep.threading, config.rho, config.fine_distance_rho)
+        from_switch = frames_from_switch(ep.threading)
     except ValueError as exc:
         raise EpisodeError(f"{path}: field 'threading': {exc}", str(path), "threading") from exc
     chunks, mask = action_chunks(ep.position_R, ep.R_CR, config.chunk)
-    return _Targets(chunks, mask, progress, ep.threading.astype(np.int64), stage)
+    return _Targets(chunks, mask, progress, ep.threading.astype(np.int64), stage, from_switch)
 
 
 class EpisodeDataset(Dataset[dict[str, torch.Tensor]]):
@@ -182,6 +185,7 @@ class EpisodeDataset(Dataset[dict[str, torch.Tensor]]):
             "progress": np.array([tg.progress[t] for tg, t in rows], dtype=np.float32),
             "threading": np.array([tg.threading[t] for tg, t in rows], dtype=np.int64),
             "stage": np.array([tg.stage[t] for tg, t in rows], dtype=np.int64),
+            "from_switch": np.array([tg.from_switch[t] for tg, t in rows], dtype=np.int64),
             "episode": self._index[:, 0].copy(),
             "frame": self._index[:, 1].copy(),
         }

@@ -88,27 +88,12 @@ def progress_labels(
     return (sign * dist / rho).astype(np.float32)
 
 
-def frames_from_switch(episode: np.ndarray, frame: np.ndarray, threading: np.ndarray) -> np.ndarray:
-    """Each sample's frame index relative to its episode's t_thr (t - t_thr), (N,) int64.
-
-    The three arrays are per sample, as ``EpisodeDataset.targets`` stacks them; each
-    episode's t_thr is its first frame with b_t = 1. Raises ValueError if an episode
-    never threads.
-    """
-    episode, frame, flag = (np.asarray(a) for a in (episode, frame, threading))
-    if not episode.shape == frame.shape == flag.shape or episode.ndim != 1:
-        raise ValueError(
-            f"episode, frame, threading: expected equal (N,) shapes, got "
-            f"{episode.shape}, {frame.shape}, {flag.shape}"
-        )
-    out = np.empty(len(frame), dtype=np.int64)
-    for e in np.unique(episode):
-        rows = episode == e
-        threads = frame[rows][flag[rows] == 1]
-        if threads.size == 0:
-            raise ValueError(f"episode {e}: the threading flag is 0 on all its frames")
-        out[rows] = frame[rows] - threads.min()
-    return out
+def frames_from_switch(threading: np.ndarray) -> np.ndarray:
+    """Each frame's index relative to t_thr, the first frame with b_t = 1: (T,) int64,
+    negative while approaching, 0 at t_thr. Raises ValueError if the episode never
+    threads."""
+    b = np.asarray(threading)
+    return np.arange(b.size) - _threading_start(b, b.size)
 
 
 def stage_labels(

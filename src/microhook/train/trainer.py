@@ -37,7 +37,6 @@ from microhook.data.augment import AugmentedFrames, AugmentSpec
 from microhook.data.dataset import DatasetConfig, EpisodeDataset, NormStats, compute_norm_stats
 from microhook.data.episode import FrameReader
 from microhook.data.feature_cache import ConcatenatedFeatures, FeatureCache
-from microhook.data.targets import frames_from_switch
 from microhook.files import write_text_atomic
 from microhook.policy.backbones import Backbone, build_backbone
 from microhook.policy.backbones.base import file_sha256
@@ -440,10 +439,7 @@ def train(
 
     writer = SummaryWriter(str(run / "tb"))
     n = len(train_targets["progress"])
-    to_switch = frames_from_switch(
-        train_targets["episode"], train_targets["frame"], train_targets["threading"]
-    )
-    near_switch = np.flatnonzero(np.abs(to_switch) <= config.switch_window)
+    near_switch = np.flatnonzero(np.abs(train_targets["from_switch"]) <= config.switch_window)
     steps_per_epoch = (n + config.batch_size - 1) // config.batch_size
     last_epoch = config.epochs if max_epochs is None else min(config.epochs, max_epochs)
     train_start = time.perf_counter()
