@@ -1,10 +1,13 @@
 """The scripted expert: its strategy's invariants and the slip model."""
 
+import json
+
 import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from microhook.cli import main
 from microhook.demo.collect import run_expert
 from microhook.demo.expert import ExpertConfig, ScriptedExpert, judged_defocus_um
 from microhook.sim.env import HookingEnv
@@ -85,3 +88,69 @@ def test_the_blur_judgement_cannot_place_a_tip_inside_the_depth_of_field():
     near = [judged_defocus_um(30.0, optics, e) for e in (-0.1, 0.1)]
     assert near[0] == 0.0 and 70 < near[1] < 85
     assert judged_defocus_um(60.0, optics, 0.1) > judged_defocus_um(60.0, optics, 0.05)
+
+
+def _perfect_eyes(**fields) -> ExpertConfig:
+    return ExpertConfig(position_noise_px=0.0, blur_noise_gain=0.0, loop_noise_px=0.0, **fields)
+
+
+def test_the_aim_point_is_drawn_per_take_within_its_spread():
+    env = HookingEnv("standard", needle="demo")
+    _, info = env.reset(seed=3)
+    config = _perfect_eyes(aim_offset_um=-6.0, aim_spread_um=4.0)
+    centred = ScriptedExpert(_perfect_eyes(), env.R_CR, env.setup.optics, 0)
+    aims = []
+    for seed in range(40):
+        expert = ScriptedExpert(config, env.R_CR, env.setup.optics, seed)
+        aims.append(expert.aim_v_um)
+        # The operator steers the tip to the aim point: the error it sees moves along v only.
+        shift = expert._perceive(info)["error_xy"] - centred._perceive(info)["error_xy"]
+        np.testing.assert_allclose(shift, [0.0, expert.aim_v_um], atol=1e-9)
+    assert min(aims) >= -10.0 and max(aims) <= -2.0
+    assert np.std(aims) > 1.0
+    assert ScriptedExpert(config, env.R_CR, env.setup.optics, 7).aim_v_um == aims[7]
+
+
+def test_without_a_spread_the_takes_replay_bit_for_bit():
+    """A zero spread draws nothing, so demonstrations collected before the spread
+    existed come out the same."""
+    env = HookingEnv("standard", needle="demo", max_cycles=30)
+    plain = run_expert(env, 11)
+    explicit = run_expert(env, 11, ExpertConfig(aim_spread_um=0.0))
+    np.testing.assert_array_equal(plain.command, explicit.command)
+    assert (
+        ScriptedExpert(ExpertConfig(aim_offset_um=-3.0), env.R_CR, env.setup.optics, 0).aim_v_um
+        == -3.0
+    )
+
+
+def _first_contact_depth(aim_um: float, seed: int = 5000) -> float:
+    """Depth of the tip past the loop centre along C's Z at the first contact."""
+    env = HookingEnv("standard", needle="demo")
+    _, info = env.reset(seed=seed)
+    expert = ScriptedExpert(ExpertConfig(aim_offset_um=aim_um), env.R_CR, env.setup.optics, seed)
+    while not info["contact"]:
+        command = expert.act(info)
+        delta = command.delta if command.frame == "C" else env.R_CR @ command.delta
+        _, _, terminated, truncated, info = env.step(delta)
+        assert not (terminated or truncated), info["outcome"]
+    return float((env.R_CR @ (info["tip_R"] - info["loop_R"]))[2])
+
+
+def test_aiming_at_the_near_rim_meets_the_far_rim_deeper():
+    """Why the aim spread varies the contact depth: the tilted loop's far rim is met
+    later the nearer to the near rim the tip enters."""
+    assert _first_contact_depth(-8.0) > _first_contact_depth(4.0) + 5.0
+
+
+def test_collect_takes_operator_overrides_and_records_them(tmp_path, capsys):
+    out = tmp_path / "demos"
+    assert main(["collect", "--episodes", "1", "--out", str(out), "--set", "aim_spread_um=3"]) == 0
+    report = json.loads((out / "collection.json").read_text())
+    assert report["expert"]["aim_spread_um"] == 3.0
+    assert report["expert"]["aim_offset_um"] == ExpertConfig().aim_offset_um
+    assert report["saved"] == 1 and (out / report["files"][0]).exists()
+
+    assert main(["collect", "--episodes", "1", "--out", str(tmp_path / "x"), "--set", "aim=3"]) == 2
+    assert "aim_spread_um" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()

@@ -18,6 +18,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--needle", default="demo", help="needle: demo, eval or .yaml path")
     parser.add_argument("--first-seed", type=int, default=0, help="seed of the first take")
     parser.add_argument("--out", type=Path, required=True, help="output directory")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override an operator parameter (an ExpertConfig field), e.g. aim_spread_um=4",
+    )
     parser.set_defaults(func=_collect)
 
     from microhook.demo.corrections import CORRECTION_SEED_BASE
@@ -51,8 +58,17 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _collect(args: argparse.Namespace) -> int:
+    from microhook.demo.expert import ExpertConfig
+    from microhook.overrides import parse_overrides
+
+    config = parse_overrides(ExpertConfig(), args.set)
     report = collect(
-        args.out, args.episodes, setup=args.setup, needle=args.needle, first_seed=args.first_seed
+        args.out,
+        args.episodes,
+        setup=args.setup,
+        needle=args.needle,
+        first_seed=args.first_seed,
+        config=config,
     )
     summary = report.as_dict()
     print(

@@ -117,6 +117,8 @@ class CollectionReport:
     setup: str
     needle: str
     requested: int
+    expert: dict[str, Any] = field(default_factory=dict)
+    """The ``ExpertConfig`` the takes were played with."""
     saved: list[str] = field(default_factory=list)
     discarded: list[dict[str, Any]] = field(default_factory=list)
     lengths_cycles: list[int] = field(default_factory=list)
@@ -132,6 +134,7 @@ class CollectionReport:
             "setup": self.setup,
             "needle": self.needle,
             "requested": self.requested,
+            "expert": self.expert,
             "saved": len(self.saved),
             "discarded": self.discarded,
             "expert_success_rate": self.success_rate,
@@ -161,7 +164,9 @@ def collect(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     env = HookingEnv(setup, needle=needle)
-    report = CollectionReport(setup=env.setup.name, needle=needle, requested=episodes)
+    report = CollectionReport(
+        setup=env.setup.name, needle=needle, requested=episodes, expert=to_dict(config)
+    )
     limit = max_attempts or 2 * episodes
     start = time.perf_counter()
     bar = tqdm(total=episodes, desc="collect", unit="ep", disable=not progress)

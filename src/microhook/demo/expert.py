@@ -60,6 +60,10 @@ class ExpertConfig:
     aim_offset_um: float = 0.0
     """Aim point relative to the loop centre along the image's v (negative: the near rim),
     so that the approach along C's Z enters the loop well before it meets the far rim."""
+    aim_spread_um: float = 0.0
+    """Half-width of the per-episode spread of the aim point along v around
+    ``aim_offset_um`` (uniform): where in the loop a person aims varies from take to take,
+    and with it the depth at which the tip meets the far rim."""
     reaction_delay_cycles: int = 1
     """Cycles between seeing and acting (150 ms each)."""
     position_noise_px: float = 0.4
@@ -128,6 +132,11 @@ class ScriptedExpert:
         self._loop_noise = np.zeros(2)
         self.last_seen: dict[str, Any] = {}
         """The (delayed) perception the last command was based on."""
+        self.aim_v_um = config.aim_offset_um
+        """This episode's aim point along v relative to the loop centre."""
+        if config.aim_spread_um > 0.0:
+            # Drawn only with a spread, so takes without one replay bit for bit.
+            self.aim_v_um += self.rng.uniform(-config.aim_spread_um, config.aim_spread_um)
 
     def _perceive(self, info: dict[str, Any]) -> dict[str, Any]:
         """What the operator reads off the current image."""
@@ -146,7 +155,7 @@ class ScriptedExpert:
             info["tip_defocus_um"], self.optics, c.blur_judgement_error * self.rng.normal()
         )
         return {
-            "error_xy": loop_xy + np.array([0.0, c.aim_offset_um]) - tip_xy,
+            "error_xy": loop_xy + np.array([0.0, self.aim_v_um]) - tip_xy,
             "defocus": defocus,
             "deflected": float(np.linalg.norm(info["deflection_R"])) > c.deflection_cue_um,
         }
