@@ -1,11 +1,13 @@
 """--set KEY=VALUE overrides: types are kept, bad keys and values name the field."""
 
+import argparse
+
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
 from microhook.demo.corrections import InterventionConfig
-from microhook.overrides import parse_overrides
+from microhook.overrides import add_override_argument, parse_overrides
 from microhook.policy.configuration_microhook import preset
 
 
@@ -34,3 +36,11 @@ def test_any_float_value_round_trips(value):
 def test_bad_overrides_name_the_field(pair, message):
     with pytest.raises(ValueError, match=message):
         parse_overrides(InterventionConfig(), [pair])
+
+
+def test_the_set_option_collects_every_pair_in_order():
+    parser = argparse.ArgumentParser()
+    add_override_argument(parser, "override a field")
+    assert parser.parse_args([]).set == []
+    args = parser.parse_args(["--set", "epochs=3", "--set", "lr=0.1", "--set", "epochs=4"])
+    assert parse_overrides(preset("cpu"), args.set).epochs == 4

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 from typing import Any, TypeVar
@@ -30,3 +31,8 @@ def parse_overrides(config: Config, pairs: list[str]) -> Config:
                 raise ValueError(f"--set {key}: expected a {type(current).__name__}, got {raw!r}")
         changes[key] = value
     return dataclasses.replace(config, **changes)  # type: ignore[type-var]
+
+
+def add_override_argument(parser: argparse.ArgumentParser, help: str) -> None:
+    """The repeatable ``--set KEY=VALUE`` option, collected into ``args.set``."""
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=help)

@@ -7,6 +7,7 @@ import argparse
 from pathlib import Path
 
 from microhook.demo.collect import collect
+from microhook.overrides import add_override_argument, parse_overrides
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -18,12 +19,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--needle", default="demo", help="needle: demo, eval or .yaml path")
     parser.add_argument("--first-seed", type=int, default=0, help="seed of the first take")
     parser.add_argument("--out", type=Path, required=True, help="output directory")
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override an operator parameter (an ExpertConfig field), e.g. aim_spread_um=4",
+    add_override_argument(
+        parser, "override an operator parameter (an ExpertConfig field), e.g. aim_spread_um=4"
     )
     parser.set_defaults(func=_collect)
 
@@ -47,19 +44,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     correct.add_argument(
         "--max-cycles", type=int, default=None, help="time limit (default: the setup's)"
     )
-    correct.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a take-over rule (an InterventionConfig field), e.g. misaligned_um=1e9",
+    add_override_argument(
+        correct, "override a take-over rule (an InterventionConfig field), e.g. misaligned_um=1e9"
     )
     correct.set_defaults(func=_correct)
 
 
 def _collect(args: argparse.Namespace) -> int:
     from microhook.demo.expert import ExpertConfig
-    from microhook.overrides import parse_overrides
 
     config = parse_overrides(ExpertConfig(), args.set)
     report = collect(
@@ -83,7 +75,6 @@ def _collect(args: argparse.Namespace) -> int:
 
 def _correct(args: argparse.Namespace) -> int:
     from microhook.demo.corrections import InterventionConfig, collect_corrections
-    from microhook.overrides import parse_overrides
 
     rules = parse_overrides(InterventionConfig(max_cycles=args.max_cycles), args.set)
     report = collect_corrections(

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from microhook.overrides import parse_overrides
+from microhook.overrides import add_override_argument, parse_overrides
 from microhook.policy.configuration_microhook import PRESETS, preset
 
 
@@ -32,9 +32,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="fine-tune this trained run (its best weights and normalisation), e.g. on "
         "demonstrations plus `microhook correct` episodes",
     )
-    parser.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field"
-    )
+    add_override_argument(parser, "override a config field (a PolicyConfig field)")
     parser.set_defaults(func=_train)
 
 
