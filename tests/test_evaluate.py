@@ -134,3 +134,33 @@ def test_evaluate_cli_refuses_a_directory_that_is_not_a_run(tmp_path, capsys):
 
     assert main(["evaluate", str(tmp_path), "--out", str(tmp_path / "o")]) != 0
     assert "not a training run" in capsys.readouterr().err
+
+
+def test_the_expert_plays_with_the_operator_model_it_is_given():
+    from microhook.demo.expert import ExpertConfig
+
+    config = RolloutConfig(executed_steps=1, max_cycles=8)
+    centred = rollout(ExpertController(), "standard", 100_000, config)
+    default = rollout(ExpertController(ExpertConfig()), "standard", 100_000, config)
+    aside = rollout(
+        ExpertController(ExpertConfig(aim_offset_um=-40.0)), "standard", 100_000, config
+    )
+    np.testing.assert_array_equal(centred.positions_R, default.positions_R)
+    assert not np.allclose(centred.positions_R, aside.positions_R)
+
+
+def test_evaluate_cli_takes_operator_overrides_for_the_expert_only(tmp_path, capsys):
+    import json
+
+    from microhook.cli import main
+
+    out = tmp_path / "eval"
+    code = main(
+        ["evaluate", "expert", "--per-setup", "1", "--max-cycles", "3", "--workers", "1",
+         "--set", "aim_spread_um=4", "--out", str(out)]
+    )  # fmt: skip
+    assert code == 0
+    assert json.loads((out / "summary.json").read_text())["expert"]["aim_spread_um"] == 4.0
+    code = main(["evaluate", str(tmp_path), "--set", "aim_spread_um=4", "--out", str(out / "p")])
+    assert code != 0 and "'expert' only" in capsys.readouterr().err
+    assert not (out / "p").exists()

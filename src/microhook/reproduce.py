@@ -261,7 +261,7 @@ def _stage_correct(out: Path, args: argparse.Namespace) -> dict[str, object]:
 def _controller_id(spec: ControllerSpec) -> str:
     """What saved rollouts were made with: the checkpoint's weights, or the expert."""
     if spec.kind == "expert":
-        return "scripted expert " + json.dumps(dataclasses.asdict(ExpertConfig()))
+        return "scripted expert " + json.dumps(dataclasses.asdict(spec.expert or ExpertConfig()))
     from microhook.policy.backbones.base import file_sha256
 
     return "sha256:" + file_sha256(Path(spec.run) / spec.checkpoint / "model.safetensors")

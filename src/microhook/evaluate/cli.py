@@ -12,6 +12,8 @@ from microhook.evaluate.report import table_one_markdown
 from microhook.evaluate.rollout import RolloutConfig
 from microhook.evaluate.runner import PROTOCOLS, ControllerSpec, evaluate, protocol_jobs, summarise
 from microhook.files import write_json_atomic, write_text_atomic
+from microhook.overrides import add_override_argument, parse_overrides
+from microhook.sim.config import to_dict
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -27,12 +29,22 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--needle", default="eval", help="needle name or YAML (default: eval)")
     parser.add_argument("--workers", type=int, help="worker processes (default: all cores)")
     parser.add_argument("--video", action="store_true", help="also write one MP4 per rollout")
+    add_override_argument(
+        parser,
+        "with 'expert': override an operator parameter (an ExpertConfig field), e.g. to "
+        "evaluate the expert a collection was made with",
+    )
     parser.set_defaults(func=_evaluate)
 
 
 def _evaluate(args: argparse.Namespace) -> int:
     if args.run == "expert":
-        spec, name = ControllerSpec("expert"), "expert"
+        from microhook.demo.expert import ExpertConfig
+
+        expert = parse_overrides(ExpertConfig(), args.set)
+        spec, name = ControllerSpec("expert", expert=expert), "expert"
+    elif args.set:
+        raise ValueError(f"--set {args.set[0]!r}: operator overrides apply to 'expert' only")
     else:
         run = Path(args.run)
         if not (run / "config.json").is_file():
@@ -55,6 +67,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         "run": args.run,
         "protocol": args.protocol,
         "needle": args.needle,
+        **({"expert": to_dict(spec.expert)} if spec.expert else {}),
         "wall_time_s": seconds,
         "table": summarise(rollouts),
     }

@@ -16,7 +16,7 @@ import multiprocessing as mp
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from tqdm import tqdm
@@ -24,6 +24,9 @@ from tqdm import tqdm
 from microhook.evaluate.metrics import wilson_interval
 from microhook.evaluate.rollout import RolloutConfig, rollout
 from microhook.sim.config import BUILTIN_SETUPS
+
+if TYPE_CHECKING:
+    from microhook.demo.expert import ExpertConfig
 
 EVAL_SEED_BASE = 100_000
 PROTOCOLS: dict[str, dict[str, int]] = {
@@ -59,6 +62,8 @@ class ControllerSpec:
     """Run directory of a policy."""
     checkpoint: str = "best"
     """Checkpoint of the run."""
+    expert: ExpertConfig | None = None
+    """The expert's operator model (default: ``ExpertConfig()``)."""
 
 
 class PolicyController:
@@ -84,20 +89,22 @@ class _ExpertOutput:
 class ExpertController:
     """The scripted demonstration expert, one command per cycle, as a reference."""
 
-    def __init__(self) -> None:
+    def __init__(self, config: ExpertConfig | None = None) -> None:
+        from microhook.demo.expert import ExpertConfig
         from microhook.sim.config import load_setup
 
+        self.config = config or ExpertConfig()
         self.optics = load_setup("standard").optics
         self.expert: Any = None
         self.episode = 0
 
     def reset(self) -> None:
-        from microhook.demo.expert import ExpertConfig, ScriptedExpert
+        from microhook.demo.expert import ScriptedExpert
         from microhook.sim.geometry import rotation_camera_from_robot
 
         R_CR = rotation_camera_from_robot(np.deg2rad(self.optics.tilt_deg))
         self.R_CR = R_CR
-        self.expert = ScriptedExpert(ExpertConfig(), R_CR, self.optics, seed=self.episode)
+        self.expert = ScriptedExpert(self.config, R_CR, self.optics, seed=self.episode)
         self.episode += 1
 
     def act(self, image: np.ndarray, info: dict[str, Any]) -> Any:
@@ -114,7 +121,9 @@ def _init_worker(spec: ControllerSpec, config: RolloutConfig, video_dir: str | N
 
     torch.set_num_threads(1)
     _WORKER["controller"] = (
-        PolicyController(spec.run, spec.checkpoint) if spec.kind == "policy" else ExpertController()
+        PolicyController(spec.run, spec.checkpoint)
+        if spec.kind == "policy"
+        else ExpertController(spec.expert)
     )
     _WORKER["config"] = config
     _WORKER["video_dir"] = video_dir
