@@ -233,3 +233,21 @@ def test_fine_tuning_starts_from_the_runs_weights_and_normalisation(demos, cache
             val_episodes=1,
             init_from=base,
         )
+
+
+def test_the_cli_resumes_a_run_with_its_own_config(demos, tmp_path, monkeypatch, capsys):
+    from microhook.cli import main
+
+    monkeypatch.setenv("MICROHOOK_CACHE", str(tmp_path / "cache"))
+    run = tmp_path / "run"
+    tiny = ["dim=32", "feedforward=64", "epochs=1", "batch_size=16", "crop_centre=peak"]
+    common = ["train", "--data", str(demos), "--out", str(run), "--val-episodes", "1"]
+    assert main([*common, *[a for pair in tiny for a in ("--set", pair)]]) == 0
+    # Only the change is given: the run's crop centre and sizes come from its config.json.
+    assert main([*common, "--resume", "--set", "epochs=2"]) == 0
+    saved = PolicyConfig.load(run / "config.json")
+    assert (saved.epochs, saved.crop_centre, saved.dim) == (2, "peak", 32)
+    assert len(json.loads((run / "history.json").read_text())) == 2
+    assert main([*common, "--resume", "--method", "hlf", "--set", "epochs=3"]) == 2
+    assert "--preset and --method do not apply" in capsys.readouterr().err
+    assert len(json.loads((run / "history.json").read_text())) == 2

@@ -6,23 +6,24 @@ import argparse
 from pathlib import Path
 
 from microhook.overrides import add_override_argument, parse_overrides
-from microhook.policy.configuration_microhook import PRESETS, preset
+from microhook.policy.configuration_microhook import PRESETS, PolicyConfig, preset
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("train", help="train a policy on demonstration episodes")
-    parser.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
+    parser.add_argument("--preset", choices=sorted(PRESETS), help="config preset (default: cpu)")
     parser.add_argument(
         "--method",
-        default="microhookact",
         choices=["microhookact", "microhookact_noadapt", "dinov3act", "microact3d", "hlf"],
+        help="policy (default: microhookact)",
     )
     parser.add_argument("--data", type=Path, required=True, help="directory of episodes")
     parser.add_argument("--out", type=Path, required=True, help="run directory")
     parser.add_argument(
         "--resume",
         action="store_true",
-        help="continue run/last exactly, with the run's config (--set epochs=N extends it)",
+        help="continue run/last exactly, with the run's own config.json (--set epochs=N "
+        "extends it)",
     )
     parser.add_argument("--val-episodes", type=int, default=5, help="held-out episodes")
     parser.add_argument(
@@ -39,7 +40,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 def _train(args: argparse.Namespace) -> int:
     from microhook.train.trainer import train
 
-    config = parse_overrides(preset(args.preset).replace(method=args.method), args.set)
+    config = parse_overrides(_base_config(args), args.set)
     result = train(
         config,
         args.data,
@@ -56,3 +57,16 @@ def _train(args: argparse.Namespace) -> int:
         f"val loss {final.get('val_loss', float('nan')):.4f}; run in {args.out}"
     )
     return 0
+
+
+def _base_config(args: argparse.Namespace) -> PolicyConfig:
+    """The run's saved config when resuming one, else the preset with the method."""
+    saved = args.out / "config.json"
+    if args.resume and saved.is_file():
+        if args.preset or args.method:
+            raise ValueError(
+                f"--resume continues {args.out} with its own config ({saved}); "
+                "--preset and --method do not apply (change fields with --set)"
+            )
+        return PolicyConfig.load(saved)
+    return preset(args.preset or "cpu").replace(method=args.method or "microhookact")
