@@ -154,3 +154,9 @@ def test_collect_takes_operator_overrides_and_records_them(tmp_path, capsys):
     assert main(["collect", "--episodes", "1", "--out", str(tmp_path / "x"), "--set", "aim=3"]) == 2
     assert "aim_spread_um" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("spread", [-1.0, float("nan")])
+def test_a_negative_aim_spread_is_refused(spread):
+    with pytest.raises(ValueError, match="'aim_spread_um': expected a half-width >= 0"):
+        ExpertConfig(aim_spread_um=spread)

@@ -93,6 +93,13 @@ class ExpertConfig:
     """Range of presses of one slip: medium steps while approaching, fine steps in fine
     alignment."""
 
+    def __post_init__(self) -> None:
+        if not self.aim_spread_um >= 0.0:
+            raise ValueError(
+                f"ExpertConfig field 'aim_spread_um': expected a half-width >= 0 um, "
+                f"got {self.aim_spread_um!r}"
+            )
+
 
 def judged_defocus_um(defocus_um: float, optics: OpticsConfig, blur_error: float) -> float:
     """The |defocus| an operator reads off the tip's blur when they misjudge its width by
