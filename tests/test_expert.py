@@ -8,7 +8,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from microhook.cli import main
-from microhook.demo.collect import run_expert
+from microhook.demo.collect import command_to_camera, run_expert
 from microhook.demo.expert import ExpertConfig, ScriptedExpert, judged_defocus_um
 from microhook.sim.env import HookingEnv
 
@@ -131,8 +131,7 @@ def _first_contact_depth(aim_um: float, seed: int = 5000) -> float:
     expert = ScriptedExpert(ExpertConfig(aim_offset_um=aim_um), env.R_CR, env.setup.optics, seed)
     while not info["contact"]:
         command = expert.act(info)
-        delta = command.delta if command.frame == "C" else env.R_CR @ command.delta
-        _, _, terminated, truncated, info = env.step(delta)
+        _, _, terminated, truncated, info = env.step(command_to_camera(env, command))
         assert not (terminated or truncated), info["outcome"]
     return float((env.R_CR @ (info["tip_R"] - info["loop_R"]))[2])
 
