@@ -14,6 +14,7 @@ from pathlib import Path
 
 from microhook.evaluate.rollout import RolloutConfig
 from microhook.evaluate.runner import ControllerSpec, evaluate, summarise
+from microhook.files import write_json_atomic
 
 
 def main() -> None:
@@ -31,8 +32,8 @@ def main() -> None:
         "wall_time_s": time.perf_counter() - start,
         "table": summarise(rollouts),
     }
-    (out / "rollouts.json").write_text(json.dumps(rollouts))
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    write_json_atomic(out / "rollouts.json", rollouts)
+    write_json_atomic(out / "summary.json", summary)
     print(json.dumps(summary["table"]["overall"]))
 
 
