@@ -164,3 +164,54 @@ def test_evaluate_cli_takes_operator_overrides_for_the_expert_only(tmp_path, cap
     code = main(["evaluate", str(tmp_path), "--set", "aim_spread_um=4", "--out", str(out / "p")])
     assert code != 0 and "'expert' only" in capsys.readouterr().err
     assert not (out / "p").exists()
+
+
+class Counting(Still):
+    """Never moves, counting its calls."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def act(self, image, info):
+        self.calls += 1
+        return super().act(image, info)
+
+
+@pytest.mark.parametrize("executed_steps, calls", [(1, 6), (2, 3), (3, 2)])
+def test_the_policy_is_called_every_executed_steps_cycles(executed_steps, calls):
+    controller = Counting()
+    config = RolloutConfig(executed_steps=executed_steps, max_cycles=6, stop_cycles=100)
+    result = rollout(controller, "standard", 100_000, config)
+    assert result.cycles == 6 and controller.calls == calls
+
+
+def test_evaluate_cli_runs_a_policy_with_the_executed_steps_it_is_given(
+    tmp_path, monkeypatch, capsys
+):
+    import json
+
+    import microhook.evaluate.cli as evaluate_cli
+    from microhook.cli import main
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"chunk": 10}))
+    seen = []
+
+    def fake_evaluate(spec, protocol, config, **kwargs):
+        seen.append((spec.run, config.executed_steps))
+        return [{"setup": "standard", "success": True, "outcome": "success", "time_s": 9.0}]
+
+    monkeypatch.setattr(evaluate_cli, "evaluate", fake_evaluate)
+    out = tmp_path / "eval"
+    assert main(["evaluate", str(run), "--executed-steps", "1", "--out", str(out)]) == 0
+    assert seen == [(str(run), 1)]
+    assert json.loads((out / "summary.json").read_text())["executed_steps"] == 1
+    assert main(["evaluate", str(run), "--out", str(tmp_path / "paper")]) == 0
+    assert seen[-1] == (str(run), 2)
+    for bad in ("0", "11"):
+        code = main(["evaluate", str(run), "--executed-steps", bad, "--out", str(out / bad)])
+        assert code != 0 and "expected 1 to the run's chunk (10)" in capsys.readouterr().err
+        assert not (out / bad).exists()
+    code = main(["evaluate", "expert", "--executed-steps", "2", "--out", str(out / "e")])
+    assert code != 0 and "policies only" in capsys.readouterr().err

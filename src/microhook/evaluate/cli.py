@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from microhook.evaluate.report import table_one_markdown
@@ -29,6 +30,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--needle", default="eval", help="needle name or YAML (default: eval)")
     parser.add_argument("--workers", type=int, help="worker processes (default: all cores)")
     parser.add_argument("--video", action="store_true", help="also write one MP4 per rollout")
+    parser.add_argument(
+        "--executed-steps",
+        type=int,
+        help="chunk steps executed per policy call, so the policy is called every N cycles "
+        "(default: 2, the paper's protocol; other values are diagnostics)",
+    )
     add_override_argument(
         parser,
         "with 'expert': override an operator parameter (an ExpertConfig field), e.g. to "
@@ -43,6 +50,8 @@ def _evaluate(args: argparse.Namespace) -> int:
 
         expert = parse_overrides(ExpertConfig(), args.set)
         spec, name = ControllerSpec("expert", expert=expert), "expert"
+        if args.executed_steps is not None:
+            raise ValueError("--executed-steps: the expert reacts every cycle; policies only")
     elif args.set:
         raise ValueError(f"--set {args.set[0]!r}: operator overrides apply to 'expert' only")
     else:
@@ -50,9 +59,16 @@ def _evaluate(args: argparse.Namespace) -> int:
         if not (run / "config.json").is_file():
             raise FileNotFoundError(f"{run}: not a training run (no config.json); or use 'expert'")
         spec, name = ControllerSpec("policy", str(run), args.checkpoint), run.name
+    config = RolloutConfig(needle=args.needle, max_cycles=args.max_cycles)
+    if args.executed_steps is not None:
+        chunk = json.loads((Path(args.run) / "config.json").read_text())["chunk"]
+        if not 1 <= args.executed_steps <= chunk:
+            raise ValueError(
+                f"--executed-steps {args.executed_steps}: expected 1 to the run's chunk ({chunk})"
+            )
+        config = replace(config, executed_steps=args.executed_steps)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    config = RolloutConfig(needle=args.needle, max_cycles=args.max_cycles)
     start = time.perf_counter()
     rollouts = evaluate(
         spec,
@@ -67,6 +83,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         "run": args.run,
         "protocol": args.protocol,
         "needle": args.needle,
+        "executed_steps": 1 if spec.kind == "expert" else config.executed_steps,
         **({"expert": to_dict(spec.expert)} if spec.expert else {}),
         "wall_time_s": seconds,
         "table": summarise(rollouts),
