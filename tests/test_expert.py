@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from microhook.cli import main
@@ -72,11 +72,15 @@ def test_slips_show_up_as_in_plane_moves_while_approaching():
     assert np.count_nonzero(slip_cmd.delta[:2]) == 1
 
 
+@example(1.3839696715374587e-06)  # once read as 0.0, 1.4e-6 off
 @given(st.floats(min_value=0.0, max_value=3000.0))
 def test_an_exact_blur_judgement_reads_the_true_defocus(defocus):
     optics = HookingEnv("standard", needle="demo").setup.optics
-    assert judged_defocus_um(defocus, optics, 0.0) == pytest.approx(defocus, abs=1e-6)
-    assert judged_defocus_um(-defocus, optics, 0.0) == pytest.approx(defocus, abs=1e-6)
+    # Near focus the inversion subtracts the diffraction spot's variance (8.8 um^2) from
+    # a variance that exceeds it by less than float64 resolves there: up to 1.5e-6 um
+    # off for a defocus of a few pm (measured over 40000 values), so 1e-5 um, not 1e-6.
+    assert judged_defocus_um(defocus, optics, 0.0) == pytest.approx(defocus, abs=1e-5)
+    assert judged_defocus_um(-defocus, optics, 0.0) == pytest.approx(defocus, abs=1e-5)
 
 
 def test_the_blur_judgement_cannot_place_a_tip_inside_the_depth_of_field():
