@@ -195,7 +195,9 @@ def test_evaluate_cli_runs_a_policy_with_the_executed_steps_it_is_given(
 
     run = tmp_path / "run"
     run.mkdir()
-    (run / "config.json").write_text(json.dumps({"chunk": 10}))
+    from microhook.policy.configuration_microhook import preset
+
+    (run / "config.json").write_text(preset("cpu").replace(chunk=10).to_json())
     seen = []
 
     def fake_evaluate(spec, protocol, config, **kwargs):

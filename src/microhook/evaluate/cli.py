@@ -61,7 +61,9 @@ def _evaluate(args: argparse.Namespace) -> int:
         spec, name = ControllerSpec("policy", str(run), args.checkpoint), run.name
     config = RolloutConfig(needle=args.needle, max_cycles=args.max_cycles)
     if args.executed_steps is not None:
-        chunk = json.loads((Path(args.run) / "config.json").read_text())["chunk"]
+        from microhook.policy.configuration_microhook import PolicyConfig
+
+        chunk = PolicyConfig.load(Path(args.run) / "config.json").chunk
         if not 1 <= args.executed_steps <= chunk:
             raise ValueError(
                 f"--executed-steps {args.executed_steps}: expected 1 to the run's chunk ({chunk})"
