@@ -123,6 +123,7 @@ def test_evaluate_cli_writes_rollouts_summary_and_videos(tmp_path):
     assert [r["setup"] for r in rollouts] == [s for s, _ in protocol_jobs("paper", 1)]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["table"]["overall"]["rollouts"] == 5
+    assert summary["executed_steps"] == 1  # the expert reacts every cycle
     assert "Standard" in (out / "summary.md").read_text()
     video = cv2.VideoCapture(str(out / "videos" / rollouts[0]["video"]))
     frames = int(video.get(cv2.CAP_PROP_FRAME_COUNT))

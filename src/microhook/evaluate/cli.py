@@ -11,7 +11,14 @@ from pathlib import Path
 
 from microhook.evaluate.report import table_one_markdown
 from microhook.evaluate.rollout import RolloutConfig
-from microhook.evaluate.runner import PROTOCOLS, ControllerSpec, evaluate, protocol_jobs, summarise
+from microhook.evaluate.runner import (
+    EXPERT_EXECUTED_STEPS,
+    PROTOCOLS,
+    ControllerSpec,
+    evaluate,
+    protocol_jobs,
+    summarise,
+)
 from microhook.files import write_json_atomic, write_text_atomic
 from microhook.overrides import add_override_argument, parse_overrides
 from microhook.sim.config import to_dict
@@ -85,7 +92,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         "run": args.run,
         "protocol": args.protocol,
         "needle": args.needle,
-        "executed_steps": 1 if spec.kind == "expert" else config.executed_steps,
+        "executed_steps": EXPERT_EXECUTED_STEPS if spec.kind == "expert" else config.executed_steps,
         **({"expert": to_dict(spec.expert)} if spec.expert else {}),
         "wall_time_s": seconds,
         "table": summarise(rollouts),

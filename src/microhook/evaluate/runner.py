@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -50,6 +50,10 @@ def protocol_jobs(protocol: str, per_setup: int | None = None) -> list[tuple[str
         for setup, count in PROTOCOLS[protocol].items()
         for i in range(count if per_setup is None else min(count, per_setup))
     ]
+
+
+EXPERT_EXECUTED_STEPS = 1
+"""The scripted expert reacts every cycle, whatever the policies' call period."""
 
 
 @dataclass(frozen=True)
@@ -133,7 +137,7 @@ def _run_job(job: tuple[str, int]) -> dict[str, Any]:
     setup, seed = job
     config: RolloutConfig = _WORKER["config"]
     if _WORKER["controller"].__class__ is ExpertController:
-        config = RolloutConfig(**{**config.__dict__, "executed_steps": 1})
+        config = replace(config, executed_steps=EXPERT_EXECUTED_STEPS)
     video_dir = _WORKER["video_dir"]
     result = rollout(_WORKER["controller"], setup, seed, config, record_frames=bool(video_dir))
     row = {
