@@ -10,15 +10,18 @@ from typing import Any, TypeVar
 Config = TypeVar("Config")
 
 
-def parse_overrides(config: Config, pairs: list[str]) -> Config:
+def parse_overrides(config: Config, pairs: list[str], option: str = "--set") -> Config:
     """``config`` with ``key=value`` overrides applied (JSON values, or plain strings);
-    an unknown key or a value of another type is a ValueError naming the field."""
+    an unknown key or a value of another type is a ValueError naming ``option`` and the
+    field."""
     fields = {f.name for f in dataclasses.fields(config)}  # type: ignore[arg-type]
     changes: dict[str, Any] = {}
     for pair in pairs:
         key, sep, raw = pair.partition("=")
         if not sep or key not in fields:
-            raise ValueError(f"--set {pair!r}: expected KEY=VALUE with KEY one of {sorted(fields)}")
+            raise ValueError(
+                f"{option} {pair!r}: expected KEY=VALUE with KEY one of {sorted(fields)}"
+            )
         try:
             value = json.loads(raw)
         except json.JSONDecodeError:
@@ -28,7 +31,9 @@ def parse_overrides(config: Config, pairs: list[str]) -> Config:
             if isinstance(current, float) and isinstance(value, int):
                 value = float(value)
             else:
-                raise ValueError(f"--set {key}: expected a {type(current).__name__}, got {raw!r}")
+                raise ValueError(
+                    f"{option} {key}: expected a {type(current).__name__}, got {raw!r}"
+                )
         changes[key] = value
     return dataclasses.replace(config, **changes)  # type: ignore[type-var]
 

@@ -22,6 +22,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     add_override_argument(
         parser, "override an operator parameter (an ExpertConfig field), e.g. aim_spread_um=4"
     )
+    parser.add_argument(
+        "--vary-needle",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="give each take its own needle drawn around --needle (a NeedleVariation field), "
+        "e.g. size_spread=0.15 or specular_range=[0.2,0.6]; repeatable",
+    )
     parser.set_defaults(func=_collect)
 
     from microhook.demo.corrections import CORRECTION_SEED_BASE
@@ -51,9 +59,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _collect(args: argparse.Namespace) -> int:
+    from microhook.demo.collect import NeedleVariation
     from microhook.demo.expert import ExpertConfig
 
     config = parse_overrides(ExpertConfig(), args.set)
+    variation = parse_overrides(NeedleVariation(), args.vary_needle, option="--vary-needle")
     report = collect(
         args.out,
         args.episodes,
@@ -61,6 +71,7 @@ def _collect(args: argparse.Namespace) -> int:
         needle=args.needle,
         first_seed=args.first_seed,
         config=config,
+        variation=variation,
     )
     summary = report.as_dict()
     print(

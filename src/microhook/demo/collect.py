@@ -5,13 +5,17 @@ and real rigs write). Per cycle t it keeps the image I_t the operator saw, the s
 reading P_t, the threading flag b_t and the command issued after seeing I_t; the frame
 after the last command is kept too, with a zero command, so eq. 8 sees the final moves.
 Failed expert takes are discarded and counted, never saved.
+
+``NeedleVariation`` optionally gives every take its own needle, drawn around the
+demonstration needle (the paper demonstrates with one needle; this is an option for
+studying the gap to the evaluation needle, off by default).
 """
 
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -21,9 +25,88 @@ from tqdm import tqdm
 from microhook.data.episode import Episode, GroundTruth, write_episode
 from microhook.demo.expert import Command, ExpertConfig, ScriptedExpert
 from microhook.files import write_json_atomic
-from microhook.sim.config import to_dict
+from microhook.sim.config import NeedleConfig, load_needle, to_dict
 from microhook.sim.contact import SUCCESS
 from microhook.sim.env import HookingEnv
+
+NEEDLE_STREAM = 0x6E656564
+"""Mixed into a take's seed for its needle draw, so the scene's own draws are unchanged."""
+
+TIP_DIAMETER_MAX_UM = 29.9
+"""The paper's stepped tip is under 30 um at its distal end."""
+
+
+@dataclass(frozen=True)
+class NeedleVariation:
+    """How much each take's needle differs from the base needle (all zero: the base)."""
+
+    size_spread: float = 0.0
+    """Relative spread of the body and tip diameters and the tip and point lengths: each
+    is scaled by its own uniform factor in [1 - s, 1 + s] (the tip diameter is then kept
+    under 30 um)."""
+    absorbance_range: tuple[float, float] | None = None
+    """Uniform range of the metal's absorbance; None keeps the base needle's."""
+    specular_range: tuple[float, float] | None = None
+    """Uniform range of the specular stripe's brightening; None keeps the base needle's."""
+    tint_spread: float = 0.0
+    """Each RGB absorbance channel is the base one times a uniform factor in [1 - t, 1]."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.size_spread < 1.0:
+            raise ValueError(f"size_spread: expected 0 <= s < 1, got {self.size_spread}")
+        if not 0.0 <= self.tint_spread < 1.0:
+            raise ValueError(f"tint_spread: expected 0 <= t < 1, got {self.tint_spread}")
+        for name in ("absorbance_range", "specular_range"):
+            bounds = getattr(self, name)
+            if bounds is None:
+                continue
+            if len(bounds) != 2 or not 0.0 <= bounds[0] <= bounds[1] <= 1.0:
+                raise ValueError(
+                    f"{name}: expected [low, high] with 0 <= low <= high <= 1, got {bounds}"
+                )
+            object.__setattr__(self, name, (float(bounds[0]), float(bounds[1])))
+
+    @property
+    def active(self) -> bool:
+        """Whether takes get needles other than the base one."""
+        return bool(
+            self.size_spread
+            or self.tint_spread
+            or self.absorbance_range is not None
+            or self.specular_range is not None
+        )
+
+    def draw(self, base: NeedleConfig, seed: int) -> NeedleConfig:
+        """The needle of the take with ``seed`` (the base needle when inactive)."""
+        if not self.active:
+            return base
+        rng = np.random.default_rng((NEEDLE_STREAM, seed))
+
+        def scaled(value: float) -> float:
+            return value * float(rng.uniform(1.0 - self.size_spread, 1.0 + self.size_spread))
+
+        body = scaled(base.body_diameter_um)
+        tip_length = scaled(base.tip_length_um)
+        tip_diameter = min(scaled(base.tip_diameter_um), TIP_DIAMETER_MAX_UM, body)
+        point_length = min(scaled(base.point_length_um), tip_length)
+        absorbance = (
+            float(rng.uniform(*self.absorbance_range)) if self.absorbance_range else base.absorbance
+        )
+        specular = (
+            float(rng.uniform(*self.specular_range)) if self.specular_range else base.specular
+        )
+        tint = rng.uniform(1.0 - self.tint_spread, 1.0, size=3)
+        return replace(
+            base,
+            name=f"{base.name}~{seed}",
+            body_diameter_um=body,
+            tip_length_um=tip_length,
+            tip_diameter_um=tip_diameter,
+            point_length_um=point_length,
+            absorbance=absorbance,
+            specular=specular,
+            color=tuple(float(c * t) for c, t in zip(base.color, tint, strict=True)),
+        )
 
 
 class Recorder:
@@ -119,6 +202,8 @@ class CollectionReport:
     requested: int
     expert: dict[str, Any] = field(default_factory=dict)
     """The ``ExpertConfig`` the takes were played with."""
+    needle_variation: dict[str, Any] = field(default_factory=dict)
+    """The ``NeedleVariation`` each take's needle was drawn with."""
     saved: list[str] = field(default_factory=list)
     discarded: list[dict[str, Any]] = field(default_factory=list)
     lengths_cycles: list[int] = field(default_factory=list)
@@ -135,6 +220,7 @@ class CollectionReport:
             "needle": self.needle,
             "requested": self.requested,
             "expert": self.expert,
+            "needle_variation": self.needle_variation,
             "saved": len(self.saved),
             "discarded": self.discarded,
             "expert_success_rate": self.success_rate,
@@ -155,23 +241,31 @@ def collect(
     config: ExpertConfig = ExpertConfig(),
     max_attempts: int | None = None,
     progress: bool = True,
+    variation: NeedleVariation = NeedleVariation(),
 ) -> CollectionReport:
     """Collect ``episodes`` successful expert demonstrations into ``out``.
 
     Seeds run from ``first_seed`` up; a failed take is discarded and the next seed is
-    tried, up to ``max_attempts`` (default: twice the request).
+    tried, up to ``max_attempts`` (default: twice the request). With an active
+    ``variation`` each take's needle is drawn around ``needle`` from its seed.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    env = HookingEnv(setup, needle=needle)
+    base_needle = load_needle(needle)
+    env = HookingEnv(setup, needle=base_needle)
     report = CollectionReport(
-        setup=env.setup.name, needle=needle, requested=episodes, expert=to_dict(config)
+        setup=env.setup.name,
+        needle=needle,
+        requested=episodes,
+        expert=to_dict(config),
+        needle_variation=to_dict(variation),
     )
     limit = max_attempts or 2 * episodes
     start = time.perf_counter()
     bar = tqdm(total=episodes, desc="collect", unit="ep", disable=not progress)
     seed = first_seed
     while len(report.saved) < episodes and seed < first_seed + limit:
+        env.needle_config = variation.draw(base_needle, seed)
         episode = run_expert(env, seed, config)
         if episode.success:
             path = out / f"episode_{len(report.saved):04d}.h5"
