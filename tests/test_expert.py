@@ -8,9 +8,12 @@ from hypothesis import example, given
 from hypothesis import strategies as st
 
 from microhook.cli import main
-from microhook.demo.collect import command_to_camera, run_expert
+from microhook.data.episode import read_episode
+from microhook.demo.collect import NeedleVariation, command_to_camera, run_expert
 from microhook.demo.expert import ExpertConfig, ScriptedExpert, judged_defocus_um
+from microhook.sim.config import NeedleConfig, load_setup
 from microhook.sim.env import HookingEnv
+from microhook.sim.scene import sample_scene
 
 
 def _expert(config: ExpertConfig, seed: int = 0) -> ScriptedExpert:
@@ -163,3 +166,74 @@ def test_collect_takes_operator_overrides_and_records_them(tmp_path, capsys):
 def test_a_negative_aim_spread_is_refused(spread):
     with pytest.raises(ValueError, match="'aim_spread_um': expected a half-width >= 0"):
         ExpertConfig(aim_spread_um=spread)
+
+
+WIDE = NeedleVariation(
+    size_spread=0.15, absorbance_range=(0.9, 0.97), specular_range=(0.2, 0.6), tint_spread=0.08
+)
+
+
+@given(seed=st.integers(0, 2**31 - 1), spread=st.floats(0.0, 0.5))
+def test_a_varied_needle_stays_within_its_ranges_and_follows_its_seed(seed, spread):
+    base = NeedleConfig()
+    variation = NeedleVariation(size_spread=spread, absorbance_range=(0.9, 0.97), tint_spread=0.1)
+    needle = variation.draw(base, seed)
+    assert needle == variation.draw(base, seed)
+    assert needle.name == f"demo~{seed}"
+    for name in ("body_diameter_um", "tip_length_um", "point_length_um"):
+        ratio = getattr(needle, name) / getattr(base, name)
+        assert 1.0 - spread - 1e-12 <= ratio <= 1.0 + spread + 1e-12
+    assert needle.tip_diameter_um <= min(29.9, needle.body_diameter_um)
+    assert needle.tip_diameter_um >= base.tip_diameter_um * (1.0 - spread) - 1e-12
+    assert needle.point_length_um <= needle.tip_length_um
+    assert 0.9 <= needle.absorbance <= 0.97
+    assert needle.specular == base.specular
+    assert all(0.9 * c <= t <= c for c, t in zip(base.color, needle.color, strict=True))
+
+
+def test_takes_get_different_needles_but_the_same_scenes():
+    base = NeedleConfig()
+    assert NeedleVariation().draw(base, 3) is base
+    first, second = WIDE.draw(base, 3), WIDE.draw(base, 4)
+    assert first.tip_diameter_um != second.tip_diameter_um
+    setup = load_setup("standard")
+    varied, plain = sample_scene(setup, 3, first), sample_scene(setup, 3, base)
+    np.testing.assert_array_equal(varied.loop_center_R, plain.loop_center_R)
+    np.testing.assert_array_equal(varied.tip_start_R, plain.tip_start_R)
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("size_spread", 1.0),
+        ("size_spread", float("nan")),
+        ("tint_spread", -0.1),
+        ("absorbance_range", (0.97, 0.9)),
+        ("specular_range", (0.2, 0.4, 0.6)),
+    ],
+)
+def test_a_bad_needle_variation_is_refused(field, value):
+    with pytest.raises(ValueError, match=field):
+        NeedleVariation(**{field: value})
+
+
+def test_collect_varies_the_needle_per_take_and_records_how(tmp_path, capsys):
+    out = tmp_path / "demos"
+    args = ["collect", "--episodes", "2", "--out", str(out), "--vary-needle", "size_spread=0.1",
+            "--vary-needle", "specular_range=[0.2,0.6]"]  # fmt: skip
+    assert main(args) == 0
+    report = json.loads((out / "collection.json").read_text())
+    assert report["needle_variation"]["size_spread"] == 0.1
+    assert report["needle_variation"]["specular_range"] == [0.2, 0.6]
+    needles = [
+        json.loads(read_episode(out / name, images=False).needle_config) for name in report["files"]
+    ]
+    assert needles[0]["name"].startswith("demo~") and needles[0] != needles[1]
+    assert all(0.2 <= needle["specular"] <= 0.6 for needle in needles)
+
+    bad = ["collect", "--episodes", "1", "--out", str(tmp_path / "x"), "--vary-needle"]
+    assert main([*bad, "size_spread=1.5"]) == 2
+    assert "size_spread" in capsys.readouterr().err
+    assert main([*bad, "spread=0.1"]) == 2
+    assert "--vary-needle 'spread=0.1'" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
