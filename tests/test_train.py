@@ -9,7 +9,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from microhook.data.dataset import DatasetConfig, EpisodeDataset
+from microhook.data.dataset import DatasetConfig, EpisodeDataset, NormStats
 from microhook.data.feature_cache import FeatureCache
 from microhook.demo.collect import collect
 from microhook.policy.configuration_microhook import PolicyConfig, preset
@@ -18,8 +18,10 @@ from microhook.train.trainer import (
     backbone_for,
     cached_features,
     epoch_order,
+    evaluate_loss,
     feature_sources,
     train,
+    weight_average,
 )
 
 TINY = preset("cpu").replace(dim=32, feedforward=64, heads=4, epochs=2, batch_size=16)
@@ -90,19 +92,80 @@ def test_added_episodes_compute_only_their_own_features(demos, tmp_path):
     np.testing.assert_array_equal(np.asarray(after[-1]), np.asarray(before[-1]))
 
 
-def test_resume_continues_the_run_exactly(demos, cache, tmp_path):
-    straight = train(TINY, demos, tmp_path / "a", cache=cache, progress=False, val_episodes=1)
-    train(TINY, demos, tmp_path / "b", cache=cache, progress=False, max_epochs=1, val_episodes=1)
+@pytest.mark.parametrize("ema_decay", [0.0, 0.9])
+def test_resume_continues_the_run_exactly(demos, cache, tmp_path, ema_decay):
+    config = TINY.replace(ema_decay=ema_decay)
+    straight = train(config, demos, tmp_path / "a", cache=cache, progress=False, val_episodes=1)
+    train(config, demos, tmp_path / "b", cache=cache, progress=False, max_epochs=1, val_episodes=1)
     resumed = train(
-        TINY, demos, tmp_path / "b", cache=cache, progress=False, resume=True, val_episodes=1
+        config, demos, tmp_path / "b", cache=cache, progress=False, resume=True, val_episodes=1
     )
     assert len(resumed.history) == 2
-    for key in ("train_loss", "val_loss"):
+    for key in ("train_loss", "val_loss", "val_switch_loss"):
         assert resumed.history[1][key] == pytest.approx(straight.history[1][key], rel=1e-6)
     a = load_file(tmp_path / "a" / "last" / "model.safetensors")
     b = load_file(tmp_path / "b" / "last" / "model.safetensors")
     for name, tensor in a.items():
         torch.testing.assert_close(b[name], tensor, rtol=1e-5, atol=1e-6)
+
+
+def test_the_weight_average_warms_up_then_decays():
+    model = torch.nn.Linear(1, 1, bias=False)
+    average = weight_average(model, decay=0.5)
+    values = [2.0, 4.0, 8.0]
+    for value in values:
+        model.weight.data.fill_(value)
+        average.update_parameters(model)
+    # first update copies; then n=1: min(0.5, 2/11) keeps 2/11; n=2: min(0.5, 3/12) keeps 1/4
+    expected = 2.0
+    expected = 2 / 11 * expected + 9 / 11 * 4.0
+    expected = 1 / 4 * expected + 3 / 4 * 8.0
+    assert average.module.weight.item() == pytest.approx(expected)
+
+
+def _val_split(demos, cache, run):
+    """The validation features, targets and normalisation a run was validated on."""
+    _, val_set = _splits(demos)
+    sources = feature_sources(val_set, val_set, 0, 0)[-1:]
+    [features] = cached_features(TINY, backbone_for(TINY), sources, cache, progress=False)
+    return features, val_set.targets(), NormStats.load(run / "norm_stats.json")
+
+
+def test_the_weight_average_is_validated_and_checkpointed(demos, cache, tmp_path):
+    run = tmp_path / "ema"
+    config = TINY.replace(ema_decay=0.9)
+    history = train(config, demos, run, cache=cache, progress=False, val_episodes=1).history
+    state = torch.load(run / "last" / "state.pt", weights_only=False)
+    saved = load_file(run / "last" / "model.safetensors")
+    for name, tensor in saved.items():
+        torch.testing.assert_close(tensor, state["average"][f"module.{name}"])
+    assert any(not torch.equal(saved[n], t) for n, t in state["training_weights"].items())
+    # Evaluation loads the average, and the logged validation loss is the average's.
+    policy = Policy.load(run, checkpoint="last")
+    for name, tensor in policy.model.state_dict().items():
+        torch.testing.assert_close(tensor, saved[name])
+    features, targets, stats = _val_split(demos, cache, run)
+    loss = evaluate_loss(policy.model, features, targets, stats, TINY.batch_size)["loss"]
+    assert history[-1]["val_loss"] == pytest.approx(loss, rel=1e-5)
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match="ema_decay"):
+            train(TINY.replace(ema_decay=bad), demos, tmp_path / "bad", cache=cache)
+        assert not (tmp_path / "bad").exists()
+
+
+def test_the_switch_loss_covers_the_frames_near_the_switch_only(demos, cache, tmp_path):
+    run = tmp_path / "run"
+    history = train(
+        TINY, demos, run, cache=cache, progress=False, max_epochs=1, val_episodes=1
+    ).history
+    model = Policy.load(run, checkpoint="last").model
+    features, targets, stats = _val_split(demos, cache, run)
+    near = np.flatnonzero(np.abs(targets["from_switch"]) <= TINY.switch_window)
+    assert 0 < near.size < len(features)
+    loss = evaluate_loss(model, features, targets, stats, TINY.batch_size, near)["loss"]
+    assert history[0]["val_switch_loss"] == pytest.approx(loss, rel=1e-5)
+    assert history[0]["val_switch_loss"] != pytest.approx(history[0]["val_loss"], rel=1e-3)
+    assert evaluate_loss(model, features, targets, stats, TINY.batch_size, near[:0]) == {}
 
 
 def _resume(config, demos, cache, run):

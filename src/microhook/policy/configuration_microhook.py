@@ -118,7 +118,14 @@ class PolicyConfig:
     switch is a few frames of each demonstration and must come within a cycle or two
     (docs/simulator.md), so a deviation may weigh it more (docs/policy.md)."""
     switch_window: int = 3
-    """Half-width (frames) of the neighbourhood of t_thr that ``switch_repeats`` weighs."""
+    """Half-width (frames) of the neighbourhood of t_thr that ``switch_repeats`` weighs
+    and that the validation loss near the switch (``val_switch_loss``) covers."""
+    ema_decay: float = 0.0
+    """Decay per step of an exponential moving average of the weights (0: off, the
+    paper's plain weights). When on, the average is what is validated, checkpointed and
+    evaluated: with a constant learning rate the validation loss of the plain weights
+    jumps by a quarter from epoch to epoch, and a best-of-epochs pick then picks noise
+    (docs/policy.md). The first steps use min(decay, (1+n)/(10+n)) after n updates."""
     seed: int = 0
     """Seed of initialisation, sampling and augmentation."""
 
@@ -165,7 +172,13 @@ class PolicyConfig:
         return cls.from_json(path.read_text(), str(path))
 
 
-ADDED_FIELDS = ("action_compand_um", "crop_centre", "switch_repeats", "switch_window")
+ADDED_FIELDS = (
+    "action_compand_um",
+    "crop_centre",
+    "switch_repeats",
+    "switch_window",
+    "ema_decay",
+)
 """Fields added after config version 1; a config without them gets their default, which
 reproduces the older runs."""
 

@@ -7,7 +7,9 @@ loss on the held-out episodes after every epoch. A run directory holds::
 
     config.json         the PolicyConfig (checked on load)
     norm_stats.json     action/progress normalisation of the training split
-    last/  best/        model.safetensors + state.pt (optimizer, epoch, history)
+    last/  best/        model.safetensors + state.pt (optimizer, epoch, history; with
+                        ema_decay, the weight average is model.safetensors and the
+                        plain weights live in state.pt for resuming)
     history.json        per-epoch losses, samples/s, wall time
     tb/                 TensorBoard logs
 
@@ -31,6 +33,7 @@ from typing import Any
 import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
+from torch.optim.swa_utils import AveragedModel
 from tqdm import tqdm
 
 from microhook.data.augment import AugmentedFrames, AugmentSpec
@@ -253,21 +256,36 @@ def evaluate_loss(
     targets: dict[str, np.ndarray],
     stats: NormStats,
     batch_size: int,
+    rows: np.ndarray | None = None,
 ) -> dict[str, float]:
-    """Mean loss parts over a split (clean features, model in eval mode, fixed seed)."""
+    """Mean loss parts over a split, or over its ``rows`` only (clean features, model in
+    eval mode, fixed seed); an empty selection gives an empty dict."""
     model.eval()
     torch.manual_seed(0)
+    selected = np.arange(len(features)) if rows is None else np.asarray(rows)
     totals: dict[str, float] = {}
     count = 0
     with torch.no_grad():
-        for start in range(0, len(features), batch_size):
-            rows = np.arange(start, min(start + batch_size, len(features)))
+        for start in range(0, len(selected), batch_size):
+            rows = selected[start : start + batch_size]
             b = make_batch([features], targets, stats, rows, np.zeros_like(rows))
             _, parts = model.loss(b.features, b.actions, b.mask, b.progress, b.stage)
             for key, value in parts.items():
                 totals[key] = totals.get(key, 0.0) + value * len(rows)
             count += len(rows)
     return {key: value / count for key, value in totals.items()}
+
+
+def weight_average(model: torch.nn.Module, decay: float) -> AveragedModel:
+    """An exponential moving average of ``model``'s weights with ``decay`` per update,
+    warmed up as min(decay, (1+n)/(10+n)) after n updates so that the random
+    initialisation is forgotten within the first epoch."""
+
+    def blend(average: torch.Tensor, current: torch.Tensor, updates: torch.Tensor) -> torch.Tensor:
+        n = float(updates)
+        return torch.lerp(average, current, 1.0 - min(decay, (1.0 + n) / (10.0 + n)))
+
+    return AveragedModel(model, avg_fn=blend)
 
 
 # Fields that may differ between a run and the run it fine-tunes: the schedule, not the model.
@@ -280,6 +298,7 @@ _SCHEDULE_FIELDS = {
     "grad_clip",
     "switch_repeats",
     "switch_window",
+    "ema_decay",
     "seed",
 }
 
@@ -392,6 +411,8 @@ def train(
     for name in ("switch_repeats", "switch_window"):
         if getattr(config, name) < 0:
             raise ValueError(f"config field '{name}': expected >= 0, got {getattr(config, name)}")
+    if not 0.0 <= config.ema_decay < 1.0:
+        raise ValueError(f"config field 'ema_decay': expected in [0, 1), got {config.ema_decay}")
     run.mkdir(parents=True, exist_ok=True)
     config_path = run / "config.json"
     if resume:
@@ -429,17 +450,24 @@ def train(
     best = float("inf")
     if initial is not None:
         model.load_state_dict(initial[0])
+    average = weight_average(model, config.ema_decay) if config.ema_decay > 0 else None
     if resume and (run / "last").exists():
-        model.load_state_dict(load_file(run / "last" / "model.safetensors"))
         state = torch.load(run / "last" / "state.pt", weights_only=False)
+        if average is None:
+            model.load_state_dict(load_file(run / "last" / "model.safetensors"))
+        else:
+            model.load_state_dict(state["training_weights"])
+            average.load_state_dict(state["average"])
         optimizer.load_state_dict(state["optimizer"])
         history, first_epoch, best = state["history"], state["epoch"] + 1, state["best"]
+    validated = model if average is None else average.module
 
     from torch.utils.tensorboard import SummaryWriter
 
     writer = SummaryWriter(str(run / "tb"))
     n = len(train_targets["progress"])
     near_switch = np.flatnonzero(np.abs(train_targets["from_switch"]) <= config.switch_window)
+    val_near_switch = np.flatnonzero(np.abs(val_targets["from_switch"]) <= config.switch_window)
     steps_per_epoch = (n + config.batch_size - 1) // config.batch_size
     last_epoch = config.epochs if max_epochs is None else min(config.epochs, max_epochs)
     train_start = time.perf_counter()
@@ -466,6 +494,8 @@ def train(
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
             optimizer.step()
+            if average is not None:
+                average.update_parameters(model)
             for key, value in parts.items():
                 sums[key] = sums.get(key, 0.0) + value
             rate = (step + 1) * config.batch_size / (time.perf_counter() - epoch_start)
@@ -475,9 +505,15 @@ def train(
         val_parts = {
             f"val_{k}": v
             for k, v in evaluate_loss(
-                model, val_features, val_targets, stats, config.batch_size
+                validated, val_features, val_targets, stats, config.batch_size
             ).items()
         }
+        # The few frames around t_thr decide the switch to threading closed-loop
+        # (docs/policy.md), and the loss over all frames hardly sees them.
+        near = evaluate_loss(
+            validated, val_features, val_targets, stats, config.batch_size, val_near_switch
+        )
+        val_parts.update({f"val_switch_{k}": v for k, v in near.items()})
         seconds = time.perf_counter() - epoch_start
         record = {
             "epoch": epoch + 1,
@@ -495,10 +531,13 @@ def train(
             "history": history,
             "best": min(best, record["val_loss"]),
         }
+        if average is not None:
+            state["training_weights"] = model.state_dict()
+            state["average"] = average.state_dict()
         if record["val_loss"] < best:
             best = record["val_loss"]
-            _save_checkpoint(run / "best", model, state)
-        _save_checkpoint(run / "last", model, state)
+            _save_checkpoint(run / "best", validated, state)
+        _save_checkpoint(run / "last", validated, state)
         write_text_atomic(run / "history.json", json.dumps(history, indent=2))
     writer.close()
     return TrainResult(run, history, feature_seconds, time.perf_counter() - train_start)
