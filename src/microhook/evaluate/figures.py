@@ -42,16 +42,19 @@ def attention_metrics(
     frames: int = TABLE_TWO_FRAMES,
     first_seed: int = 200_000,
     max_cycles: int | None = None,
+    setup: str = "standard",
+    checkpoint: str = "best",
 ) -> dict[str, Any]:
     """Mean recall/focality over ``frames`` clear-tip frames of closed-loop rollouts
-    (at most 40 rollouts of at most ``max_cycles`` cycles)."""
-    controller = PolicyController(str(run), "best")
-    half_dof = depth_of_field_um(load_setup("standard").optics) / 2.0
+    (at most 40 rollouts of at most ``max_cycles`` cycles) on ``setup`` (Table II: the
+    Standard one; another shows what a domain shift does to the attention)."""
+    controller = PolicyController(str(run), checkpoint)
+    half_dof = depth_of_field_um(load_setup(setup).optics) / 2.0
     recalls, focalities = [], []
     seed = first_seed
     config = RolloutConfig(max_cycles=max_cycles)
     while len(recalls) < frames and seed < first_seed + 40:
-        result = rollout(controller, "standard", seed, config, record_calls=True)
+        result = rollout(controller, setup, seed, config, record_calls=True)
         clear = [i for i, info in enumerate(result.infos) if abs(info["tip_defocus_um"]) < half_dof]
         # Spread the chosen frames over the clear part of the rollout.
         for i in clear[:: max(1, len(clear) // 10)]:
