@@ -124,7 +124,7 @@ class PolicyConfig:
     """Decay per step of an exponential moving average of the weights (0: off, the
     paper's plain weights). When on, the average is what is validated, checkpointed and
     evaluated: with a constant learning rate the validation loss of the plain weights
-    jumps by a quarter from epoch to epoch, and a best-of-epochs pick then picks noise
+    jumps by up to a quarter from epoch to epoch, and a best-of-epochs pick then picks noise
     (docs/policy.md). The first steps use min(decay, (1+n)/(10+n)) after n updates."""
     seed: int = 0
     """Seed of initialisation, sampling and augmentation."""

@@ -267,12 +267,12 @@ def evaluate_loss(
     count = 0
     with torch.no_grad():
         for start in range(0, len(selected), batch_size):
-            rows = selected[start : start + batch_size]
-            b = make_batch([features], targets, stats, rows, np.zeros_like(rows))
+            batch = selected[start : start + batch_size]
+            b = make_batch([features], targets, stats, batch, np.zeros_like(batch))
             _, parts = model.loss(b.features, b.actions, b.mask, b.progress, b.stage)
             for key, value in parts.items():
-                totals[key] = totals.get(key, 0.0) + value * len(rows)
-            count += len(rows)
+                totals[key] = totals.get(key, 0.0) + value * len(batch)
+            count += len(batch)
     return {key: value / count for key, value in totals.items()}
 
 
@@ -466,8 +466,10 @@ def train(
 
     writer = SummaryWriter(str(run / "tb"))
     n = len(train_targets["progress"])
-    near_switch = np.flatnonzero(np.abs(train_targets["from_switch"]) <= config.switch_window)
-    val_near_switch = np.flatnonzero(np.abs(val_targets["from_switch"]) <= config.switch_window)
+    near_switch, val_near_switch = (
+        np.flatnonzero(np.abs(t["from_switch"]) <= config.switch_window)
+        for t in (train_targets, val_targets)
+    )
     steps_per_epoch = (n + config.batch_size - 1) // config.batch_size
     last_epoch = config.epochs if max_epochs is None else min(config.epochs, max_epochs)
     train_start = time.perf_counter()

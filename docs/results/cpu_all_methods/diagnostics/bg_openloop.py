@@ -43,7 +43,7 @@ for seed in seeds:
                 att = out.attention
                 h, w = att.shape
                 pv, pu = np.unravel_index(np.argmax(att), att.shape)
-                peak = np.array([(pu + 0.5) * 384 / w, (pv + 0.5) * 384 / h])
+                peak = np.array([(pu + 0.5) * image.shape[1] / w, (pv + 0.5) * image.shape[0] / h])
                 loop_c = info["loop_box"].reshape(2, 2).mean(0)
                 tip_c = np.array(
                     [(info["tip_box"][0] + info["tip_box"][2]) / 2, info["tip_box"][1]]
