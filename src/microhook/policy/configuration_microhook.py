@@ -207,9 +207,12 @@ PRESETS: dict[str, PolicyConfig] = {
         heads=4,
         local_size=5,
         attention_dropout=0.0,
+        crop_centre="peak",
         lr=1e-4,
         epochs=14,
         augment_copies=1,
+        action_compand_um=5.0,
+        ema_decay=0.999,
     ),
 }
 
@@ -245,6 +248,14 @@ PRESET_DIFFERENCES = {
     "residual and feed-forward dropout of 0.1 stay)",
     "schedule": "paper: lr 1e-5, 100 epochs, no feature cache; cpu: lr 1e-4, 14 epochs, "
     "one cached augmented copy per frame besides the clean one",
+    "crop centre": "paper: the attention map's centroid; cpu: its peak cell (on the "
+    "coarse 16x16 map the centroid of an attention spread along the needle lies on its "
+    "body, docs/policy.md)",
+    "action targets": "paper: linear (eq. 8); cpu: companded with s = 5 um, so that the "
+    "L1 loss weighs the fine alignment's few-um moves against the approach's hundreds",
+    "weights": "paper: plain weights (it names no averaging); cpu: an exponential moving "
+    "average (decay 0.999) is validated, checkpointed and evaluated, because at lr 1e-4 "
+    "the plain weights' validation loss jumps from epoch to epoch",
 }
 
 
