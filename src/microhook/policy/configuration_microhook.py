@@ -55,8 +55,8 @@ class PolicyConfig:
     """Side of the full-resolution local fine crop (11x11 = 121 tokens)."""
     crop_centre: str = "centroid"
     """Where the ACGL crops are centred: 'centroid' of the attention map (the paper) or
-    its 'peak' cell (a variant: the centroid of an attention spread over the whole
-    needle lies on its body, docs/policy.md)."""
+    its 'peak' cell (the cpu preset's: the centroid of an attention spread over the
+    whole needle lies on its body, docs/policy.md)."""
     tau: float = 0.2
     """Temperature of eq. 7."""
     delta: float = -1.5
