@@ -1,11 +1,21 @@
-"""Evaluator: outcome detection on scripted controllers, metrics, Wilson intervals."""
+"""Evaluator: outcome detection on scripted controllers, metrics, Wilson intervals, Fisher's
+exact test."""
 
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.stats import fisher_exact
 
-from microhook.evaluate.metrics import attention_recall_focality, box_mask, wilson_interval
+from microhook.evaluate.metrics import (
+    attention_recall_focality,
+    box_mask,
+    fisher_exact_p,
+    wilson_interval,
+)
+from microhook.evaluate.report import comparison_markdown, comparisons
 from microhook.evaluate.rollout import PREMATURE_STOP, RolloutConfig, rollout
 from microhook.evaluate.runner import ExpertController, protocol_jobs, summarise
 from microhook.sim.contact import OUT_OF_VIEW, SUCCESS
@@ -76,6 +86,40 @@ def test_wilson_intervals_match_known_values():
     assert low == 0.0 and high == pytest.approx(0.4345, abs=1e-4)
     with pytest.raises(ValueError):
         wilson_interval(6, 5)
+
+
+def test_fisher_exact_matches_known_values():
+    assert fisher_exact_p(3, 4, 1, 4) == pytest.approx(0.485714, abs=1e-6)  # the tea tasting
+    assert fisher_exact_p(5, 5, 5, 5) == 1.0
+    assert fisher_exact_p(10, 10, 0, 10) == pytest.approx(2 / 184756, rel=1e-9)
+    assert fisher_exact_p(1, 4, 3, 4) == fisher_exact_p(3, 4, 1, 4)
+    with pytest.raises(ValueError, match="successes_b"):
+        fisher_exact_p(1, 5, 6, 5)
+    with pytest.raises(ValueError, match="trials_a"):
+        fisher_exact_p(0, 0, 1, 5)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.data())
+def test_fisher_exact_agrees_with_scipy(data):
+    n1, n2 = data.draw(st.integers(1, 40)), data.draw(st.integers(1, 40))
+    a, b = data.draw(st.integers(0, n1)), data.draw(st.integers(0, n2))
+    expected = fisher_exact([[a, n1 - a], [b, n2 - b]])[1]
+    assert fisher_exact_p(a, n1, b, n2) == pytest.approx(min(expected, 1.0), rel=1e-9, abs=1e-12)
+
+
+def test_comparisons_put_each_method_against_microhookact():
+    def table(successes, rollouts):
+        return {"overall": {"successes": successes, "rollouts": rollouts}}
+
+    rows = comparisons({"microhookact": table(3, 4), "hlf": table(1, 4), "expert": table(4, 4)})
+    assert list(rows) == ["hlf", "expert"]
+    assert rows["hlf"]["fisher_p"] == pytest.approx(0.485714, abs=1e-6)
+    assert rows["hlf"]["reference_successes"] == 3
+    text = comparison_markdown(rows)
+    assert "| HLF | 1/4 | 3/4 | +50.0 | 0.486 |" in text
+    assert "| Scripted expert (reference) | 4/4 | 3/4 | -25.0 |" in text
+    assert comparisons({"hlf": table(1, 4)}) == {}
 
 
 def test_attention_metrics_on_hand_made_maps():

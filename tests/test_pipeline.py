@@ -91,7 +91,11 @@ def test_reproduce_all_methods_trains_side_by_side(tmp_path, monkeypatch):
     results = json.loads((out / "results.json").read_text())
     assert set(results["table_I_paper_protocol"]) == {*methods, "expert"}
     assert results["table_II"] is not None
-    assert "Table II" in (out / "report.md").read_text()
+    compared = results["comparisons_with_microhookact"]["paper"]
+    assert set(compared) == {*methods[1:], "expert"}
+    assert all(0.0 < row["fisher_p"] <= 1.0 for row in compared.values())
+    report = (out / "report.md").read_text()
+    assert "Table II" in report and "MicroHookACT against each method" in report
 
 
 def test_stage_markers_record_their_scope(tmp_path, capsys):

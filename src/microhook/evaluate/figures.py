@@ -23,6 +23,8 @@ from microhook.evaluate.metrics import attention_recall_focality, box_mask
 from microhook.evaluate.report import (
     PAPER_TABLE_II,
     aligned_endpoints_figure,
+    comparison_markdown,
+    comparisons,
     rollout_figure,
     table_one_markdown,
     table_two_markdown,
@@ -134,6 +136,7 @@ def write_report(
     extended = {
         m: tables[f"{m}/extended"] for m in [*methods, "expert"] if f"{m}/extended" in tables
     }
+    compared = {"paper": comparisons(paper_tables), "extended": comparisons(extended)}
 
     trajectories_figure(rollouts, figures / "trajectories_C.png")
     demos = [read_episode(p, images=False) for p in episode_paths(out / "demos")]
@@ -163,6 +166,7 @@ def write_report(
     results = {
         "table_I_paper_protocol": paper_tables,
         "table_I_extended": extended,
+        "comparisons_with_microhookact": compared,
         "table_II": table_two,
         "final_losses": runs,
         "training_seconds": train_seconds,
@@ -210,9 +214,20 @@ def write_report(
             "",
             table_one_markdown(extended, intervals=True),
         ]
-    lines += ["", "Failure causes (paper protocol):", ""]
-    for name, table in paper_tables.items():
-        lines.append(f"- {name}: {table['overall']['failures'] or 'none'}")
+    for protocol, rows in compared.items():
+        if rows:
+            lines += [
+                "",
+                f"MicroHookACT against each method, overall ({protocol} protocol; "
+                "a p under 0.05 says the difference is unlikely to be chance):",
+                "",
+                comparison_markdown(rows),
+            ]
+    for protocol, protocol_tables in (("paper", paper_tables), ("extended", extended)):
+        if protocol_tables:
+            lines += ["", f"Failure causes ({protocol} protocol):", ""]
+            for name, table in protocol_tables.items():
+                lines.append(f"- {name}: {table['overall']['failures'] or 'none'}")
     if table_two is not None:
         lines += [
             "",

@@ -1,5 +1,5 @@
-"""Metrics: success rates with Wilson intervals, execution time, attention recall and
-focality (paper Table II)."""
+"""Metrics: success rates with Wilson intervals, Fisher's exact test between two methods'
+success rates, attention recall and focality (paper Table II)."""
 
 from __future__ import annotations
 
@@ -19,6 +19,27 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[f
     centre = (p + z * z / (2 * trials)) / denom
     half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
     return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def fisher_exact_p(successes_a: int, trials_a: int, successes_b: int, trials_b: int) -> float:
+    """Two-sided p of Fisher's exact test that two methods succeed equally often.
+
+    With the margins fixed, the successes of ``a`` are hypergeometric; p sums the
+    probabilities of every split of the successes no more probable than the observed
+    one. Integer arithmetic, so ties are exact."""
+    for name, k, n in (("a", successes_a, trials_a), ("b", successes_b, trials_b)):
+        if n <= 0:
+            raise ValueError(f"trials_{name}: expected > 0, got {n}")
+        if not 0 <= k <= n:
+            raise ValueError(f"successes_{name}: expected 0..{n}, got {k}")
+    total = successes_a + successes_b
+    weights = [
+        math.comb(trials_a, x) * math.comb(trials_b, total - x)
+        for x in range(max(0, total - trials_b), min(total, trials_a) + 1)
+    ]
+    observed = math.comb(trials_a, successes_a) * math.comb(trials_b, successes_b)
+    extreme = sum(w for w in weights if w <= observed)
+    return min(1.0, extreme / math.comb(trials_a + trials_b, total))
 
 
 def box_mask(shape: tuple[int, int], boxes: list[np.ndarray]) -> np.ndarray:

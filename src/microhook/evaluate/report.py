@@ -15,6 +15,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from microhook.evaluate.metrics import fisher_exact_p
+
 SETUP_TITLES = {
     "standard": "Standard",
     "hard_position": "Hard Position",
@@ -77,6 +79,49 @@ def table_one_markdown(tables: dict[str, dict[str, Any]], intervals: bool = Fals
                 + " | ".join(paper)
                 + f" | {overall}/30 | {ptime} |"
             )
+    return "\n".join(lines)
+
+
+def comparisons(
+    tables: dict[str, dict[str, Any]], reference: str = "microhookact"
+) -> dict[str, dict[str, Any]]:
+    """Each other method's overall success against ``reference``'s: the counts and the
+    two-sided p of Fisher's exact test (is the difference more than chance?)."""
+    if reference not in tables:
+        return {}
+    ref = tables[reference]["overall"]
+    rows = {}
+    for method, table in tables.items():
+        if method == reference:
+            continue
+        row = table["overall"]
+        rows[method] = {
+            "successes": row["successes"],
+            "rollouts": row["rollouts"],
+            "reference_successes": ref["successes"],
+            "reference_rollouts": ref["rollouts"],
+            "fisher_p": fisher_exact_p(
+                ref["successes"], ref["rollouts"], row["successes"], row["rollouts"]
+            ),
+        }
+    return rows
+
+
+def comparison_markdown(rows: dict[str, dict[str, Any]], reference: str = "microhookact") -> str:
+    """The rows of ``comparisons`` as a table: who is ahead, by how much, and the p."""
+    ours = METHOD_TITLES.get(reference, reference)
+    lines = [
+        f"| Method | Overall | {ours} | {ours} minus method (points) | Fisher p (two-sided) |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for method, row in rows.items():
+        rate = row["successes"] / row["rollouts"]
+        ref_rate = row["reference_successes"] / row["reference_rollouts"]
+        lines.append(
+            f"| {METHOD_TITLES.get(method, method)} | {row['successes']}/{row['rollouts']} "
+            f"| {row['reference_successes']}/{row['reference_rollouts']} "
+            f"| {100 * (ref_rate - rate):+.1f} | {row['fisher_p']:.3g} |"
+        )
     return "\n".join(lines)
 
 
