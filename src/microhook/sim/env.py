@@ -23,6 +23,7 @@ from gymnasium import spaces
 
 from microhook.sim.config import NeedleConfig, SetupConfig, load_needle, load_setup
 from microhook.sim.contact import OUT_OF_VIEW, SUCCESS, TIME_LIMIT, ContactModel
+from microhook.sim.geometry import Camera
 from microhook.sim.render import Renderer, ground_truth
 from microhook.sim.scene import Scene, sample_scene
 
@@ -137,7 +138,7 @@ class HookingEnv(gymnasium.Env):
     # --- helpers -------------------------------------------------------------------------
 
     @property
-    def camera(self):
+    def camera(self) -> Camera:
         return self.scene.camera
 
     @property
