@@ -96,6 +96,8 @@ def test_reproduce_all_methods_trains_side_by_side(tmp_path, monkeypatch):
     assert all(0.0 < row["fisher_p"] <= 1.0 for row in compared.values())
     report = (out / "report.md").read_text()
     assert "Table II" in report and "MicroHookACT against each method" in report
+    causes = report.split("Failure causes (paper protocol):\n\n")[1].split("\n\n")[0]
+    assert causes.startswith("- microhookact: ") and "{" not in causes
 
 
 def test_stage_markers_record_their_scope(tmp_path, capsys):

@@ -227,7 +227,9 @@ def write_report(
         if protocol_tables:
             lines += ["", f"Failure causes ({protocol} protocol):", ""]
             for name, table in protocol_tables.items():
-                lines.append(f"- {name}: {table['overall']['failures'] or 'none'}")
+                causes = sorted(table["overall"]["failures"].items(), key=lambda c: -c[1])
+                listed = ", ".join(f"`{cause}` {count}" for cause, count in causes)
+                lines.append(f"- {name}: {listed or 'none'}")
     if table_two is not None:
         lines += [
             "",
