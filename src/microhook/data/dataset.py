@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import secrets
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, ClassVar, Literal, TypeVar
@@ -38,6 +37,7 @@ from microhook.data.targets import (
     progress_labels,
     stage_labels,
 )
+from microhook.files import write_text_atomic
 
 Split = Literal["train", "val"]
 ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
@@ -282,18 +282,8 @@ class NormStats:
 
     def save(self, path: PathLike) -> None:
         """Write as JSON atomically (temporary file, fsync, rename)."""
-        path = Path(path)
         text = json.dumps({"version": self.VERSION, **asdict(self)}, indent=2) + "\n"
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-        try:
-            with open(tmp, "x", encoding="utf-8") as fh:
-                fh.write(text)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
+        write_text_atomic(Path(path), text)
 
     @classmethod
     def load(cls, path: PathLike) -> NormStats:
