@@ -1,11 +1,15 @@
 """Hand-placed needle paths: through the centre, against the rim, far off."""
 
+import dataclasses
+
 import gymnasium
 import numpy as np
 import pytest
 
 import microhook  # noqa: F401 - registers the env
+from microhook.sim.config import load_setup
 from microhook.sim.contact import FME_BENT, FME_PUSHED, MISSED, SUCCESS
+from microhook.sim.loop_mechanics import LoopMechanics
 
 
 def thread_vertically(offset_xy, setup="standard", seed=1, needle=None, step=4.0):
@@ -80,3 +84,104 @@ def test_approach_along_the_optical_axis_touches_the_far_inner_edge():
     assert info["rim_contact"]
     # Moving along C's Z carries the tip towards R's +Y: it meets the rim on that side.
     assert info["deflection_R"][1] > 0.0
+
+
+# --- the mechanics contact model (loop_mechanics.py) ------------------------------------
+
+
+def mechanics_setup(base="standard", **fme):
+    setup = load_setup(base)
+    return setup.replace(fme=dataclasses.replace(setup.fme, contact_model="mechanics", **fme))
+
+
+@pytest.mark.parametrize("needle", ["demo", "eval"])
+def test_mechanics_through_the_centre_succeeds_without_touching(needle):
+    outcome, rim, _ = thread_vertically((0.0, 0.0), setup=mechanics_setup(), needle=needle)
+    assert outcome == SUCCESS and not rim
+
+
+@pytest.mark.parametrize("direction", [0.0, 90.0, 180.0, 270.0])
+def test_mechanics_twenty_micrometres_off_drags_the_loop_and_bends_it(direction):
+    angle = np.radians(direction)
+    outcome, rim, _ = thread_vertically(
+        (20.0 * np.cos(angle), 20.0 * np.sin(angle)), setup=mechanics_setup()
+    )
+    assert rim and outcome == FME_BENT
+
+
+def max_drag_of_a_graze(setup, offset_eta, needle="demo"):
+    """Thread straight down with the axis ``offset_eta`` um across the thread; returns the
+    outcome and the greatest drag."""
+    env = gymnasium.make(
+        "microhook/Hooking-v0", setup=setup, needle=needle, action_frame="R", noise=False
+    )
+    env.reset(seed=1)
+    scene = env.unwrapped.scene
+    across = scene.frame_axes[1] * offset_eta
+    tip = scene.loop_center_R + np.array([across[0], across[1], -60.0])
+    env.reset(seed=1, options={"tip_R": tip})
+    most = 0.0
+    for _ in range(300):
+        _, _, terminated, truncated, info = env.step(np.array([0.0, 0.0, 2.0]))
+        most = max(most, env.unwrapped.contact.state.drag_um)
+        if terminated or truncated:
+            return info["outcome"], most
+    raise AssertionError("the path never ended")
+
+
+def test_a_graze_drags_the_loop_by_the_stiffness_ratio_times_the_taper_friction():
+    # No bend limit in reach: the rim rides the point's cone, then slides up the needle.
+    setup = mechanics_setup(bend_drag_um=5000.0, friction_coefficient=0.1)
+    mech = LoopMechanics.from_config(setup.fme)
+    needle = setup.needle
+    taper = np.arctan2(needle.tip_diameter_um / 2, needle.point_length_um)
+    offset = 14.0
+    push = offset + needle.tip_diameter_um / 2 - setup.fme.loop_inner_diameter_um / 2
+    outcome, drag = max_drag_of_a_graze(setup, offset)
+    # The holder's jitter turns the push a few degrees off "across the thread".
+    expected = mech.stiffness_ratio(np.pi / 2) * push * np.tan(taper + mech.friction_angle)
+    assert outcome == SUCCESS
+    assert drag == pytest.approx(expected, rel=0.1)
+
+
+def test_a_drag_past_the_bend_limit_bends_the_fme_and_less_does_not():
+    outcome, drag = max_drag_of_a_graze(mechanics_setup(bend_drag_um=5000.0), 13.0)
+    assert outcome == SUCCESS
+    assert max_drag_of_a_graze(mechanics_setup(bend_drag_um=0.8 * drag), 13.0)[0] == FME_BENT
+    assert max_drag_of_a_graze(mechanics_setup(bend_drag_um=1.2 * drag), 13.0)[0] == SUCCESS
+
+
+@pytest.mark.parametrize("model", ["thresholds", "mechanics"])
+def test_creeping_along_the_optical_axis_long_after_the_contact_fails(model):
+    setup = load_setup("standard")
+    setup = setup.replace(fme=dataclasses.replace(setup.fme, contact_model=model))
+    env = gymnasium.make("microhook/Hooking-v0", setup=setup, noise=False)
+    env.reset(seed=3)
+    scene = env.unwrapped.scene
+    x_C, y_C, _ = scene.camera.to_camera(scene.loop_center_R)
+    tip = np.round(scene.camera.point_on_ray_at_height(x_C, y_C, scene.loop_center_R[2] - 60.0))
+    env.reset(seed=3, options={"tip_R": tip})
+    for _ in range(200):
+        _, _, terminated, truncated, info = env.step(np.array([0.0, 0.0, 2.0]))
+        if terminated or truncated:
+            break
+    assert info["outcome"] in (FME_BENT, FME_PUSHED)
+
+
+def test_mechanics_a_rim_wedged_by_the_point_moves_in_the_image():
+    """On the cone the taper wedges the rim down (drag >= K u tan(alpha - phi)), and the
+    drag, seen through the tilted camera, moves the loop along the image's v."""
+    env = gymnasium.make("microhook/Hooking-v0", setup=mechanics_setup(), noise=False)
+    env.reset(seed=3)
+    scene = env.unwrapped.scene
+    x_C, y_C, _ = scene.camera.to_camera(scene.loop_center_R)
+    tip = np.round(scene.camera.point_on_ray_at_height(x_C, y_C, scene.loop_center_R[2] - 60.0))
+    env.reset(seed=3, options={"tip_R": tip})
+    for _ in range(100):
+        _, _, terminated, _, info = env.step(np.array([0.0, 0.0, 2.0]))
+        if info["rim_contact"] and info["deflection_R"][2] > 5.0:
+            break
+        assert not terminated
+    shift_C = env.unwrapped.R_CR @ info["deflection_R"]
+    assert info["deflection_R"][1] > 0.0  # pushed towards R's +Y, the far rim
+    assert shift_C[1] < -1.0  # the drag dominates: the loop moves up the image

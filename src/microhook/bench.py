@@ -10,6 +10,7 @@ import sys
 
 TARGETS: dict[str, str] = {
     "sim": "microhook.sim.bench:bench_sim",
+    "contact": "microhook.demo.operator:bench_contact",
     "features": "microhook.policy.bench:bench_features",
     "train": "microhook.train.bench:bench_train",
     "policy": "microhook.train.bench:bench_policy",

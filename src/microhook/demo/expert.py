@@ -65,7 +65,7 @@ class ExpertConfig:
     ``aim_offset_um`` (uniform): where in the loop a person aims varies from take to take,
     and with it the depth at which the tip meets the far rim."""
     reaction_delay_cycles: int = 1
-    """Cycles between seeing and acting (150 ms each)."""
+    """Cycles between seeing and acting (150 ms each); a person's is about 2 (300 ms)."""
     position_noise_px: float = 0.4
     """Tip localisation error (std) when in focus."""
     blur_noise_gain: float = 0.3
@@ -81,8 +81,15 @@ class ExpertConfig:
     tip in focus read anywhere from 0 to 70 um."""
     overshoot_probability: float = 0.12
     """Chance that an in-plane key is pressed once too often."""
+    contact_cue: str = "state"
+    """How the contact is seen. ``state``: the loop's true deflection exceeds
+    ``deflection_cue_um`` (read from the simulator, privileged); ``image``: the loop has
+    moved ``contact_cue_px`` in the image, as a person sees it."""
     deflection_cue_um: float = 1.0
-    """Loop deflection at which the operator sees the contact."""
+    """``state`` cue: loop deflection (um, any direction) at which the contact is seen."""
+    contact_cue_px: float = 2.0
+    """``image`` cue: the loop's shift in the image (pixels) that is seen; a person
+    notices about 2 px of motion of a sharp edge."""
     slip_probability: float = 0.1
     """Chance per cycle, while approaching and in fine alignment, that an unwanted
     in-plane key is pressed (a slip of the finger or a misread axis); the operator sees
@@ -94,6 +101,11 @@ class ExpertConfig:
     alignment."""
 
     def __post_init__(self) -> None:
+        if self.contact_cue not in ("state", "image"):
+            raise ValueError(
+                f"ExpertConfig field 'contact_cue': expected 'state' or 'image', "
+                f"got {self.contact_cue!r}"
+            )
         if not self.aim_spread_um >= 0.0:
             raise ValueError(
                 f"ExpertConfig field 'aim_spread_um': expected a half-width >= 0 um, "
@@ -164,8 +176,20 @@ class ScriptedExpert:
         return {
             "error_xy": loop_xy + np.array([0.0, self.aim_v_um]) - tip_xy,
             "defocus": defocus,
-            "deflected": float(np.linalg.norm(info["deflection_R"])) > c.deflection_cue_um,
+            "deflected": self._sees_contact(info["deflection_R"]),
         }
+
+    def _sees_contact(self, deflection_R: np.ndarray) -> bool:
+        c = self.config
+        if c.contact_cue == "image":
+            return self.loop_shift_px(deflection_R) >= c.contact_cue_px
+        return float(np.linalg.norm(deflection_R)) > c.deflection_cue_um
+
+    def loop_shift_px(self, deflection_R: np.ndarray) -> float:
+        """How far the loop has moved in the image (pixels): its deflection seen through
+        the telecentric lens, the shift the renderer gives the electrode."""
+        shift_C = self.R_CR @ np.asarray(deflection_R, dtype=float)
+        return float(np.hypot(shift_C[0], shift_C[1])) / self.optics.um_per_px
 
     def _key_steps(
         self, error: np.ndarray, tolerance: float, fine_only: bool = False

@@ -148,16 +148,27 @@ class FMEConfig:
     """Rotation of the holder (thread direction) about R's Z, from R's +X."""
     holder_angle_jitter_deg: float = 5.0
     """Uniform random jitter added to the holder angle per scene."""
+    contact_model: Literal["thresholds", "mechanics"] = "thresholds"
+    """thresholds: the fixed slip/stick/drag thresholds below (every measured result);
+    mechanics: stiffness and friction derived from the ribbon (``loop_mechanics.py``, the
+    ``mechanics`` contact overlay; docs/simulator.md says why it is not the default)."""
+    youngs_modulus_gpa: float = 2.5
+    """Young's modulus of the polyimide (Kapton/PI-2611: 2.5-8.5 GPa)."""
+    friction_coefficient: float = 0.3
+    """Coulomb friction of polyimide on the steel needle (0.2-0.5 dry)."""
+    bend_drag_um: float = 100.0
+    """Drag of the loop, carried down with the needle, that counts as the FME bent with
+    the needle tip (the paper's failure); also the push from above that bends it."""
     slip_deflection_um: float = 6.5
-    """Lateral rim deflection below which the needle slides along the rim."""
+    """thresholds model: lateral rim deflection below which the needle slides along the rim."""
     stick_deflection_um: float = 7.5
-    """Lateral deflection at which the rim sticks to the needle and is dragged along."""
+    """thresholds model: deflection at which the rim sticks and is dragged along."""
     max_lateral_deflection_um: float = 14.0
-    """Lateral deflection beyond which the loop is bent off (failure)."""
+    """thresholds model: lateral deflection beyond which the loop is bent off."""
     max_drag_um: float = 25.0
-    """Downward drag of the loop beyond which the FME is bent with the needle (failure)."""
+    """thresholds model: downward drag beyond which the FME is bent with the needle."""
     max_push_um: float = 12.0
-    """Downward push on the ring or thread from above beyond which it is bent (failure)."""
+    """thresholds model: downward push from above beyond which the FME is bent."""
 
 
 @dataclass(frozen=True)
@@ -275,6 +286,8 @@ _POSITIVE = {
     "texture_scale_um",
     "trace_width_um",
     "support_width_um",
+    "youngs_modulus_gpa",
+    "bend_drag_um",
     "slip_deflection_um",
     "stick_deflection_um",
     "max_lateral_deflection_um",
@@ -293,6 +306,7 @@ _POSITIVE = {
     "miss_depth_um",
 }
 _FRACTION = {
+    "friction_coefficient",
     "absorbance",
     "edge_absorbance",
     "trace_absorbance",

@@ -1,23 +1,29 @@
 """Needle-loop contact, loop compliance and the rollout outcome.
 
-The loop is a compliant ring in a horizontal plane, held by the thread's cantilever.
-With ``h`` the depth of the needle point below the ring's top face and ``r(h)`` the
-needle radius at the ring (the widest part inside the ring's thickness):
+The loop is a compliant ring in a horizontal plane at the free end of the electrode's
+polyimide cantilever. With ``d`` the needle axis' offset from the loop centre, ``s`` the
+height of the rim above the needle's point and ``r(s)`` the needle's radius there, a
+needle whose axis is inside the hole pushes the rim outwards by
+``u = |d| + r(s) - R_hole`` when that is positive (the loop moves in the image).
 
-* axis inside the hole, ``|d| + r(h) <= R_hole``: the needle passes freely;
-* axis inside the hole but the needle overlaps the rim: the rim is pushed outwards by
-  ``m = |d| + r(h) - R_hole`` (visible deflection). Up to ``slip_deflection_um`` the
-  needle slides along the rim; above it friction makes the rim stick and the loop is
-  dragged down with the needle (fully at ``stick_deflection_um``). A drag beyond
-  ``max_drag_um`` or a deflection beyond ``max_lateral_deflection_um`` bends the FME;
-* axis outside the hole over polyimide or support: the needle presses the electrode
-  down with it; beyond ``max_push_um`` the FME is bent (a missed hook);
-* axis outside the electrode: a tip ``miss_depth_um`` below the loop has passed beside
-  it (unidirectional hooking cannot recover: failure).
+``contact_model: mechanics`` (the default, ``loop_mechanics.py``): the rim is held on the
+needle by Coulomb friction and carried down with it (drag ``w``) until the ribbon's
+vertical spring force overcomes friction, ``w = K u tan(alpha + phi)``; then it slides up
+the needle. The rim is solved for that quasi-static equilibrium after every 1 um of needle
+motion. A drag beyond ``bend_drag_um`` bends the FME with the needle (``fme_bent``), and so
+does a push from above on the ring or thread beyond it (``fme_pushed``).
 
-Success: the axis is inside the hole and the point is ``success_depth_um`` (150 um,
-half the stepped tip) below the loop's mid-plane. Motion is sub-stepped at 1 um so that
-fast moves cannot jump through the ring.
+``contact_model: thresholds`` (the ``strict`` overlay, sessions 1-16): up to
+``slip_deflection_um`` the needle slides along the rim; above it the rim sticks and is
+dragged down (fully at ``stick_deflection_um``); a drag beyond ``max_drag_um`` or a
+deflection beyond ``max_lateral_deflection_um`` bends the FME, a push from above beyond
+``max_push_um`` pushes it.
+
+Either way: an axis outside the electrode whose point is ``miss_depth_um`` below the loop
+has passed beside it (unidirectional hooking cannot recover: ``missed_loop``). Success:
+the axis is inside the hole and the point is ``success_depth_um`` (150 um, half the
+stepped tip) below the loop's (dragged) mid-plane. Motion is sub-stepped at 1 um near the
+loop so that fast moves cannot jump through the ring.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from microhook.sim.loop_mechanics import LoopMechanics
 from microhook.sim.scene import Scene
 
 SUCCESS = "success"
@@ -61,6 +68,9 @@ class ContactModel:
         self.success_depth = scene.setup.episode.success_depth_um
         self.miss_depth = scene.setup.episode.miss_depth_um
         self.state = ContactState()
+        self.mechanics = LoopMechanics.from_config(self.cfg)
+        mechanics = self.cfg.contact_model == "mechanics"
+        self._step = self._mechanics_step if mechanics else self._threshold_step
 
     def advance(self, start_R: np.ndarray, end_R: np.ndarray) -> ContactState:
         """Move the point from ``start_R`` to ``end_R``; returns the updated state."""
@@ -79,7 +89,7 @@ class ContactModel:
                 break
         return self.state
 
-    def _step(self, previous: np.ndarray, tip: np.ndarray) -> None:
+    def _threshold_step(self, previous: np.ndarray, tip: np.ndarray) -> None:
         scene, cfg, state = self.scene, self.cfg, self.state
         rest = scene.loop_center_R
         xi, eta = scene.to_fme_plane(np.array(tip[0]), np.array(tip[1]))
@@ -127,6 +137,97 @@ class ContactModel:
         self._relax()
         if depth > self.miss_depth:
             state.outcome = MISSED
+
+    def _mechanics_step(self, previous: np.ndarray, tip: np.ndarray) -> None:
+        scene, cfg, state, mech = self.scene, self.cfg, self.state, self.mechanics
+        rest = scene.loop_center_R
+        xi, eta = scene.to_fme_plane(np.array(tip[0]), np.array(tip[1]))
+        offset = np.array([float(xi), float(eta)])
+        distance = float(np.hypot(*offset))
+        depth = tip[2] - (rest[2] - cfg.thickness_um / 2.0)
+        """Depth of the point below the resting rim's top face."""
+        pushed_rim = state.rim_contact
+        state.contact = state.rim_contact = False
+        direction = offset / distance if distance > 1e-9 else np.array([1.0, 0.0])
+        hole = scene.fme.hole_radius(direction)
+        # A rim already pushed moves with the needle: the axis stays inside the moved hole.
+        if distance < hole or pushed_rim:
+            carried = state.drag_um + (tip[2] - previous[2]) if state.drag_um > 0.0 else 0.0
+            ratio = mech.stiffness_ratio(float(np.arctan2(abs(direction[1]), abs(direction[0]))))
+            drag, push = self._rim_equilibrium(depth, carried, distance, hole, ratio)
+            state.drag_um = drag
+            lateral = scene.frame_axes.T @ (max(push, 0.0) * direction)
+            state.deflection_R = np.array([lateral[0], lateral[1], drag])
+            state.contact = state.rim_contact = push > 0.0
+            if drag > mech.bend_drag_um or push > mech.lateral_limit_um:
+                state.outcome = FME_BENT
+                return
+            if tip[2] - (rest[2] + drag) >= self.success_depth:
+                state.outcome = SUCCESS
+            return
+        material = float(scene.fme.material_sdf(np.array(xi), np.array(eta)))
+        if depth > 0.0 and material < float(scene.needle.radius_at(depth)):
+            state.contact = True
+            # Pressed from above, the electrode goes down with the needle point.
+            state.drag_um = 0.0
+            state.deflection_R = np.array([0.0, 0.0, depth])
+            if depth > mech.bend_drag_um:
+                state.outcome = FME_PUSHED
+            return
+        self._relax()
+        if depth > self.miss_depth:
+            state.outcome = MISSED
+
+    def _taper(self, s: float) -> float:
+        """Half-angle (rad) of the needle's surface at height ``s`` above the point."""
+        needle = self.scene.needle.config
+        if s < needle.point_length_um:
+            return float(np.arctan2(needle.tip_diameter_um / 2.0, needle.point_length_um))
+        return 0.0 if s < needle.tip_length_um else np.pi / 2
+
+    def _rim_equilibrium(
+        self, depth: float, carried: float, distance: float, hole: float, ratio: float
+    ) -> tuple[float, float]:
+        """(drag, push) of the rim once friction and the ribbon's springs balance.
+
+        ``carried`` is the drag if the rim stuck to the needle since the last sub-step. Too
+        much drag for friction to hold and the rim slides up the needle (less drag); too
+        little on a steep taper and the taper wedges it down (more drag)."""
+        mech, needle = self.mechanics, self.scene.needle
+
+        def push_at(drag: float) -> float:
+            s = depth - drag
+            return distance + float(needle.radius_at(s)) - hole if s > 0.0 else -1.0
+
+        def excess(drag: float) -> tuple[float, float]:
+            low, high = mech.drag_limits(push_at(drag), self._taper(depth - drag), ratio)
+            return drag - high, drag - low
+
+        carried = min(max(carried, 0.0), max(depth, 0.0))
+        over, under = excess(carried)
+        if over > 0.0:
+            drag = self._first_root(lambda w: excess(w)[0] <= 0.0, carried, 0.0)
+        elif under < 0.0:
+            drag = self._first_root(lambda w: excess(w)[1] >= 0.0, carried, max(depth, 0.0))
+        else:
+            drag = carried
+        return drag, push_at(drag)
+
+    @staticmethod
+    def _first_root(holds, start: float, stop: float, step: float = 0.5) -> float:
+        """The first drag from ``start`` towards ``stop`` at which ``holds`` (to 0.01 um)."""
+        sign = 1.0 if stop > start else -1.0
+        previous, current = start, start
+        while sign * (stop - current) > 0.0:
+            current = start + sign * min(abs(stop - start), abs(current - start) + step)
+            if holds(current):
+                low, high = previous, current
+                while abs(high - low) > 0.01:
+                    middle = (low + high) / 2.0
+                    low, high = (low, middle) if holds(middle) else (middle, high)
+                return high
+            previous = current
+        return stop
 
     def _relax(self) -> None:
         """Released, the elastic loop springs back to rest."""
