@@ -1,4 +1,5 @@
-"""``microhook bench TARGET``: speed benchmarks that print one JSON object each.
+"""``microhook bench TARGET``: benchmarks that print one JSON object each (speed, and
+``contact``: how often a person-like operator hooks on the simulator's contact).
 
 Each target lives in the room that owns the code it measures; this table only names it.
 """
@@ -18,7 +19,7 @@ TARGETS: dict[str, str] = {
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("bench", help="speed benchmarks (JSON on stdout)")
+    parser = subparsers.add_parser("bench", help="benchmarks (JSON on stdout)")
     parser.add_argument("target", choices=sorted(TARGETS))
     parser.add_argument("--json", action="store_true", help="print JSON (the only format)")
     parser.add_argument("--repeats", type=int, default=50, help="timed repetitions")

@@ -28,6 +28,7 @@ loop so that fast moves cannot jump through the ring.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -144,15 +145,15 @@ class ContactModel:
         xi, eta = scene.to_fme_plane(np.array(tip[0]), np.array(tip[1]))
         offset = np.array([float(xi), float(eta)])
         distance = float(np.hypot(*offset))
-        depth = tip[2] - (rest[2] - cfg.thickness_um / 2.0)
-        """Depth of the point below the resting rim's top face."""
+        depth = tip[2] - (rest[2] - cfg.thickness_um / 2.0)  # below the resting top face
         pushed_rim = state.rim_contact
         state.contact = state.rim_contact = False
         direction = offset / distance if distance > 1e-9 else np.array([1.0, 0.0])
         hole = scene.fme.hole_radius(direction)
         # A rim already pushed moves with the needle: the axis stays inside the moved hole.
         if distance < hole or pushed_rim:
-            carried = state.drag_um + (tip[2] - previous[2]) if state.drag_um > 0.0 else 0.0
+            # A rim in contact first moves with the needle; a released one has sprung back.
+            carried = state.drag_um + (tip[2] - previous[2]) if pushed_rim else 0.0
             ratio = mech.stiffness_ratio(float(np.arctan2(abs(direction[1]), abs(direction[0]))))
             drag, push = self._rim_equilibrium(depth, carried, distance, hole, ratio)
             state.drag_um = drag
@@ -214,7 +215,9 @@ class ContactModel:
         return drag, push_at(drag)
 
     @staticmethod
-    def _first_root(holds, start: float, stop: float, step: float = 0.5) -> float:
+    def _first_root(
+        holds: Callable[[float], bool], start: float, stop: float, step: float = 0.5
+    ) -> float:
         """The first drag from ``start`` towards ``stop`` at which ``holds`` (to 0.01 um)."""
         sign = 1.0 if stop > start else -1.0
         previous, current = start, start
