@@ -6,7 +6,12 @@ import numpy as np
 import pytest
 
 from microhook import files
-from microhook.files import read_json_record, write_json_atomic, write_text_atomic
+from microhook.files import (
+    atomic_directory,
+    read_json_record,
+    write_json_atomic,
+    write_text_atomic,
+)
 
 
 def test_json_is_written_whole_with_numpy_values(tmp_path):
@@ -45,3 +50,20 @@ def test_records_that_cannot_be_read_are_ignored_by_name(tmp_path, capsys):
     good = tmp_path / "good.json"
     write_json_atomic(good, {"scope": {"preset": "cpu"}})
     assert read_json_record(good) == {"scope": {"preset": "cpu"}}
+
+
+def test_a_directory_appears_whole_or_not_at_all(tmp_path):
+    out = tmp_path / "dataset"
+    with pytest.raises(RuntimeError, match="killed"), atomic_directory(out) as tmp:
+        (tmp / "meta").mkdir()
+        (tmp / "meta" / "info.json").write_text("{}")
+        raise RuntimeError("killed half-way")
+    assert list(tmp_path.iterdir()) == []
+    out.mkdir()  # an empty directory may be replaced
+    with atomic_directory(out) as tmp:
+        (tmp / "meta").mkdir()
+        write_json_atomic(tmp / "meta" / "info.json", {"done": True})
+    assert json.loads((out / "meta" / "info.json").read_text()) == {"done": True}
+    assert [p.name for p in tmp_path.iterdir()] == ["dataset"]
+    with pytest.raises(ValueError, match="not an empty directory"), atomic_directory(out):
+        pass
