@@ -14,6 +14,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 
+from microhook.cli import main
 from microhook.data import lerobot
 from microhook.data.episode import (
     Episode,
@@ -332,3 +333,17 @@ def test_a_dataset_without_a_needed_feature_is_refused_by_file_and_feature(expor
     with pytest.raises(LeRobotError, match=r"'codebase_version': expected 'v3.0', got 'v2.1'"):
         import_lerobot(old, tmp_path / "out")
     assert not (tmp_path / "out").exists()
+
+
+def test_the_commands(exported, tmp_path, capsys):
+    episodes, _ = exported
+    dataset, back = tmp_path / "dataset", tmp_path / "back"
+    assert main(["export", "lerobot", str(episodes), "--out", str(dataset)]) == 0
+    assert main(["import", "lerobot", str(dataset), "--out", str(back)]) == 0
+    out = capsys.readouterr().out
+    assert "2 episodes (16 frames)" in out and str(back) in out
+    assert [p.name for p in episode_paths(back)] == ["episode_0000.h5", "episode_0001.h5"]
+    assert main(["import", "lerobot", str(dataset), "--out", str(back)]) == 2
+    assert "not an empty directory" in capsys.readouterr().err
+    assert main(["import", "lerobot", str(tmp_path / "absent"), "--out", str(tmp_path / "x")]) == 2
+    assert "info.json: '<file>': expected a file" in capsys.readouterr().err
