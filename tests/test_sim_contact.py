@@ -185,3 +185,11 @@ def test_mechanics_a_rim_wedged_by_the_point_moves_in_the_image():
     shift_C = env.unwrapped.R_CR @ info["deflection_R"]
     assert info["deflection_R"][1] > 0.0  # pushed towards R's +Y, the far rim
     assert shift_C[1] < -1.0  # the drag dominates: the loop moves up the image
+
+
+def test_an_unknown_contact_model_is_refused_with_the_field_named():
+    setup = load_setup("standard")
+    setup = setup.replace(fme=dataclasses.replace(setup.fme, contact_model="rubber"))
+    env = gymnasium.make("microhook/Hooking-v0", setup=setup)
+    with pytest.raises(ValueError, match=r"fme\.contact_model.*'rubber'"):
+        env.reset(seed=0)

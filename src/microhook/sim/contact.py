@@ -70,8 +70,13 @@ class ContactModel:
         self.miss_depth = scene.setup.episode.miss_depth_um
         self.state = ContactState()
         self.mechanics = LoopMechanics.from_config(self.cfg)
-        mechanics = self.cfg.contact_model == "mechanics"
-        self._step = self._mechanics_step if mechanics else self._threshold_step
+        steps = {"thresholds": self._threshold_step, "mechanics": self._mechanics_step}
+        if self.cfg.contact_model not in steps:
+            raise ValueError(
+                f"setup {scene.setup.name!r}: field 'fme.contact_model': expected one of "
+                f"{sorted(steps)}, got {self.cfg.contact_model!r}"
+            )
+        self._step = steps[self.cfg.contact_model]
 
     def advance(self, start_R: np.ndarray, end_R: np.ndarray) -> ContactState:
         """Move the point from ``start_R`` to ``end_R``; returns the updated state."""
