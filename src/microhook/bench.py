@@ -15,6 +15,7 @@ TARGETS: dict[str, str] = {
     "features": "microhook.policy.bench:bench_features",
     "train": "microhook.train.bench:bench_train",
     "policy": "microhook.train.bench:bench_policy",
+    "evaluate": "microhook.evaluate.bench:bench_evaluate",
 }
 
 

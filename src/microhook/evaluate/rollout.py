@@ -89,6 +89,76 @@ class RolloutResult:
         }
 
 
+class _Episode:
+    """One rollout's env and record, advanced one policy call at a time, so that a single
+    loop (``rollout``) and a lockstep batch of them (``rollout_batch``) share every rule
+    of execution and outcome."""
+
+    def __init__(
+        self,
+        setup: str,
+        seed: int,
+        config: RolloutConfig,
+        record_frames: bool,
+        record_calls: bool,
+        env_factory: Callable[..., HookingEnv],
+    ) -> None:
+        self.config = config
+        self.record_frames = record_frames
+        self.record_calls = record_calls
+        self.env = env_factory(
+            setup, needle=config.needle, noise=config.noise, max_cycles=config.max_cycles
+        )
+        self.image, self.info = self.env.reset(seed=seed)
+        self.positions = [self.info["position_R"]]
+        self.result = RolloutResult(
+            self.env.setup.name, seed, "", False, 0, 0.0, np.zeros(0), np.zeros(0)
+        )
+        self.outcome: str | None = None
+
+    def execute(self, output: Any) -> bool:
+        """Execute the first ``executed_steps`` steps of one call's chunk; True once the
+        rollout has ended."""
+        config, result = self.config, self.result
+        chunk = np.asarray(output.chunk, dtype=float)
+        if self.record_calls:
+            result.calls.append(output)
+            result.infos.append(self.info)
+        if getattr(output, "progress", None) is not None:
+            result.progress.append(float(output.progress))
+            result.w_local.append(float(output.w_local))
+        previous = np.zeros(3)
+        for step in chunk[: config.executed_steps]:
+            if self.record_frames:
+                result.frames.append(self.image)
+            self.image, _, terminated, truncated, self.info = self.env.step(step - previous)
+            previous = step
+            self.positions.append(self.info["position_R"])
+            if terminated or truncated:
+                self.outcome = self.info["outcome"]
+                break
+            recent = np.asarray(self.positions[-config.stop_cycles - 1 :])
+            if len(recent) > config.stop_cycles:
+                travelled = np.abs(np.diff(recent, axis=0)).sum()
+                if travelled < config.stop_motion_um:
+                    self.outcome = PREMATURE_STOP
+                    break
+        return self.outcome is not None
+
+    def finish(self) -> RolloutResult:
+        result = self.result
+        if self.record_frames:
+            result.frames.append(self.image)
+        positions_R = np.asarray(self.positions)
+        result.outcome = self.outcome
+        result.success = self.outcome == SUCCESS
+        result.cycles = self.info["cycle"]
+        result.time_s = self.info["time_s"]
+        result.positions_R = positions_R
+        result.positions_C = positions_R @ self.env.R_CR.T
+        return result
+
+
 def rollout(
     controller: Controller,
     setup: str,
@@ -99,44 +169,71 @@ def rollout(
     env_factory: Callable[..., HookingEnv] = HookingEnv,
 ) -> RolloutResult:
     """Run ``controller`` on the scene ``(setup, seed)`` until the episode ends."""
-    env = env_factory(setup, needle=config.needle, noise=config.noise, max_cycles=config.max_cycles)
-    image, info = env.reset(seed=seed)
+    episode = _Episode(setup, seed, config, record_frames, record_calls, env_factory)
     controller.reset()
-    positions = [info["position_R"]]
-    result = RolloutResult(env.setup.name, seed, "", False, 0, 0.0, np.zeros(0), np.zeros(0))
-    outcome = None
-    while outcome is None:
-        output = controller.act(image, info)
-        chunk = np.asarray(output.chunk, dtype=float)
-        if record_calls:
-            result.calls.append(output)
-            result.infos.append(info)
-        if getattr(output, "progress", None) is not None:
-            result.progress.append(float(output.progress))
-            result.w_local.append(float(output.w_local))
-        previous = np.zeros(3)
-        for step in chunk[: config.executed_steps]:
-            if record_frames:
-                result.frames.append(image)
-            image, _, terminated, truncated, info = env.step(step - previous)
-            previous = step
-            positions.append(info["position_R"])
-            if terminated or truncated:
-                outcome = info["outcome"]
-                break
-            recent = np.asarray(positions[-config.stop_cycles - 1 :])
-            if len(recent) > config.stop_cycles:
-                travelled = np.abs(np.diff(recent, axis=0)).sum()
-                if travelled < config.stop_motion_um:
-                    outcome = PREMATURE_STOP
-                    break
-    if record_frames:
-        result.frames.append(image)
-    positions_R = np.asarray(positions)
-    result.outcome = outcome
-    result.success = outcome == SUCCESS
-    result.cycles = info["cycle"]
-    result.time_s = info["time_s"]
-    result.positions_R = positions_R
-    result.positions_C = positions_R @ env.R_CR.T
-    return result
+    while not episode.execute(controller.act(episode.image, episode.info)):
+        pass
+    return episode.finish()
+
+
+class BatchController(Protocol):
+    """Maps the current frames of several rollouts to one chunk each, in one call.
+
+    ``rollouts`` names each row's rollout (its index in the job list), so that a
+    controller with per-rollout state (HLF's stage) keeps it apart; ``start(i)`` is
+    called before rollout i's first frame.
+    """
+
+    def start(self, rollout: int) -> None: ...
+
+    def act_batch(
+        self, rollouts: list[int], images: np.ndarray, infos: list[dict[str, Any]]
+    ) -> list[Any]: ...
+
+
+def rollout_batch(
+    controller: BatchController,
+    jobs: list[tuple[str, int]],
+    batch_size: int,
+    config: RolloutConfig = RolloutConfig(),
+    record_frames: bool = False,
+    on_finish: Callable[[int, RolloutResult], Any] | None = None,
+    env_factory: Callable[..., HookingEnv] = HookingEnv,
+) -> list[Any]:
+    """Run the rollouts ``jobs`` ((setup, seed) each) with up to ``batch_size`` envs in
+    lockstep: each round, one ``act_batch`` call on every running env's frame, then each
+    env executes its own chunk. An env whose episode ended hands its slot to the next job,
+    so the batch stays full until the jobs run out.
+
+    Each env has its own seed and RNG and each row of a batch is computed independently,
+    so a rollout's result does not depend on its batch or its neighbours (up to the order
+    of floating-point sums in the policy). Returns, in job order, ``on_finish(i, result)``
+    of each rollout (default: the result itself), called as soon as it ends so that its
+    frames can be written and freed.
+    """
+    if batch_size < 1:
+        raise ValueError(f"batch_size: expected at least 1, got {batch_size}")
+    finish = on_finish or (lambda _, result: result)
+    results: list[Any] = [None] * len(jobs)
+    waiting = iter(range(len(jobs)))
+    running: dict[int, _Episode] = {}
+
+    def fill() -> None:
+        while len(running) < batch_size:
+            i = next(waiting, None)
+            if i is None:
+                return
+            controller.start(i)
+            setup, seed = jobs[i]
+            running[i] = _Episode(setup, seed, config, record_frames, False, env_factory)
+
+    fill()
+    while running:
+        ids = list(running)
+        images = np.stack([running[i].image for i in ids])
+        outputs = controller.act_batch(ids, images, [running[i].info for i in ids])
+        for i, output in zip(ids, outputs, strict=True):
+            if running[i].execute(output):
+                results[i] = finish(i, running.pop(i).finish())
+        fill()
+    return results

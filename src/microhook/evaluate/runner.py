@@ -8,6 +8,12 @@ Protocols (fixed seeds, the same for every method, so comparisons are paired):
 Evaluation seeds start at ``EVAL_SEED_BASE`` and never meet the demonstrations' seeds
 (collection counts up from 0). Hard Position's blocks follow the seed, so consecutive
 seeds test the blocks in sequence, as the paper does.
+
+A policy's rollouts run batched: each worker process steps ``batch_size`` envs in
+lockstep and sends their frames through the backbone and heads as one batch
+(``rollout.rollout_batch``); ``batch_size=1`` runs one rollout at a time (the unbatched
+path, ``rollout.rollout``). The scripted expert has nothing to batch and always runs one
+at a time.
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ import numpy as np
 from tqdm import tqdm
 
 from microhook.evaluate.metrics import wilson_interval
-from microhook.evaluate.rollout import RolloutConfig, rollout
+from microhook.evaluate.rollout import RolloutConfig, RolloutResult, rollout, rollout_batch
 from microhook.sim.config import BUILTIN_SETUPS
 
 if TYPE_CHECKING:
@@ -70,19 +76,56 @@ class ControllerSpec:
     """The expert's operator model (default: ``ExpertConfig()``)."""
 
 
+BATCH_SIZES: dict[str, int] = {"cpu": 8, "cuda": 32}
+"""Default rollouts per batch by the policy's device type. On a 2-core CPU one torch
+thread per worker runs the cpu preset's backbone at 8 frames about 3x faster per frame
+than at 1, and larger batches gain little more (docs/evaluation.md); a GPU is only kept
+busy by larger batches."""
+
+
+def default_batch_size(device: str) -> int:
+    """Rollouts per batch for a policy on ``device`` (a torch device string)."""
+    kind = device.split(":")[0]
+    if kind not in BATCH_SIZES:
+        raise ValueError(
+            f"device {device!r}: no default batch size; expected one of "
+            f"{sorted(BATCH_SIZES)} or an explicit batch_size"
+        )
+    return BATCH_SIZES[kind]
+
+
 class PolicyController:
-    """A trained Policy as a rollout controller (it sees the image only)."""
+    """A trained Policy as a rollout controller (it sees the image only), for one
+    rollout at a time (``reset``/``act``) or a batch of them (``start``/``act_batch``)."""
 
     def __init__(self, run: str, checkpoint: str) -> None:
         from microhook.policy.inference import Policy
 
         self.policy = Policy.load(Path(run), checkpoint)
+        self.stages: dict[int, int] = {}
+        """HLF's stage per batched rollout."""
+
+    @property
+    def device(self) -> str:
+        return str(self.policy.backbone.mean_px.device)
 
     def reset(self) -> None:
         self.policy.reset()
 
     def act(self, image: np.ndarray, info: dict[str, Any]) -> Any:
         return self.policy.act(image)
+
+    def start(self, rollout: int) -> None:
+        self.stages[rollout] = 0
+
+    def act_batch(
+        self, rollouts: list[int], images: np.ndarray, infos: list[dict[str, Any]]
+    ) -> list[Any]:
+        outputs = self.policy.act_batch(images, [self.stages[i] for i in rollouts])
+        for i, output in zip(rollouts, outputs, strict=True):
+            if output.stage is not None:
+                self.stages[i] = output.stage
+        return outputs
 
 
 @dataclass
@@ -120,26 +163,30 @@ class ExpertController:
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(spec: ControllerSpec, config: RolloutConfig, video_dir: str | None) -> None:
+def _init_worker(
+    spec: ControllerSpec, config: RolloutConfig, video_dir: str | None, batch_size: int | None
+) -> None:
     import torch
 
     torch.set_num_threads(1)
-    _WORKER["controller"] = (
+    controller = (
         PolicyController(spec.run, spec.checkpoint)
         if spec.kind == "policy"
         else ExpertController(spec.expert)
     )
+    _WORKER["controller"] = controller
+    if isinstance(controller, ExpertController):
+        config = replace(config, executed_steps=EXPERT_EXECUTED_STEPS)
+        batch_size = 1
+    elif batch_size is None:
+        batch_size = default_batch_size(controller.device)
     _WORKER["config"] = config
     _WORKER["video_dir"] = video_dir
+    _WORKER["batch_size"] = batch_size
 
 
-def _run_job(job: tuple[str, int]) -> dict[str, Any]:
-    setup, seed = job
-    config: RolloutConfig = _WORKER["config"]
-    if _WORKER["controller"].__class__ is ExpertController:
-        config = replace(config, executed_steps=EXPERT_EXECUTED_STEPS)
-    video_dir = _WORKER["video_dir"]
-    result = rollout(_WORKER["controller"], setup, seed, config, record_frames=bool(video_dir))
+def _row(result: RolloutResult, video_dir: str | None) -> dict[str, Any]:
+    """A rollout as saved in ``rollouts.json``, its video written when asked."""
     row = {
         **result.summary(),
         "positions_C": result.positions_C.tolist(),
@@ -149,6 +196,7 @@ def _run_job(job: tuple[str, int]) -> dict[str, Any]:
     if video_dir:
         from microhook.evaluate.video import write_video
 
+        setup, seed = result.setup, result.seed
         name = f"{setup}_{seed}.mp4"
         period = result.time_s / max(result.cycles, 1)
         labels = [f"{setup} {seed} t={i * period:.2f}s" for i in range(len(result.frames))]
@@ -156,6 +204,26 @@ def _run_job(job: tuple[str, int]) -> dict[str, Any]:
         write_video(Path(video_dir) / name, result.frames, 1.0 / period, labels)
         row["video"] = name
     return row
+
+
+def _run_jobs(jobs: list[tuple[str, int]]) -> list[dict[str, Any]]:
+    """One worker's share of the rollouts, batched unless its batch size is 1."""
+    config: RolloutConfig = _WORKER["config"]
+    video_dir = _WORKER["video_dir"]
+    controller = _WORKER["controller"]
+    if _WORKER["batch_size"] == 1:
+        return [
+            _row(rollout(controller, setup, seed, config, record_frames=bool(video_dir)), video_dir)
+            for setup, seed in jobs
+        ]
+    return rollout_batch(
+        controller,
+        jobs,
+        _WORKER["batch_size"],
+        config,
+        record_frames=bool(video_dir),
+        on_finish=lambda _, result: _row(result, video_dir),
+    )
 
 
 def evaluate(
@@ -166,26 +234,49 @@ def evaluate(
     progress: bool = True,
     jobs: list[tuple[str, int]] | None = None,
     video_dir: Path | None = None,
+    batch_size: int | None = None,
 ) -> list[dict[str, Any]]:
     """Run every rollout of ``protocol`` (or ``jobs``), in parallel over the cores;
-    with ``video_dir``, each rollout's microscope view is also written there as MP4."""
+    with ``video_dir``, each rollout's microscope view is also written there as MP4.
+
+    Each worker takes every ``workers``-th job and runs a policy's share in batches of
+    ``batch_size`` rollouts (default: ``default_batch_size`` of the policy's device; 1:
+    one at a time). Results come back in job order and do not depend on the split.
+    """
     config = config or RolloutConfig()
+    if batch_size is not None and batch_size < 1:
+        raise ValueError(
+            f"batch_size: expected at least 1 (or None for the default), got {batch_size}"
+        )
     if video_dir is not None:
         Path(video_dir).mkdir(parents=True, exist_ok=True)
     jobs = jobs if jobs is not None else protocol_jobs(protocol)
     workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
+    # One share per worker when batched (its batch refills itself); one job per task
+    # otherwise, so that the progress bar moves with each rollout.
+    shares = (
+        [list(range(w, len(jobs), workers)) for w in range(workers)]
+        if batch_size != 1 and spec.kind == "policy"
+        else [[i] for i in range(len(jobs))]
+    )
     context = mp.get_context("spawn")
     video = None if video_dir is None else str(video_dir)
-    with context.Pool(workers, initializer=_init_worker, initargs=(spec, config, video)) as pool:
-        results = list(
-            tqdm(
-                pool.imap(_run_job, jobs),
-                total=len(jobs),
-                desc=f"rollouts {spec.run or spec.kind}",
-                unit="rollout",
-                disable=not progress,
-            )
-        )
+    initargs = (spec, config, video, batch_size)
+    results: list[dict[str, Any]] = [{} for _ in jobs]
+    with (
+        context.Pool(workers, initializer=_init_worker, initargs=initargs) as pool,
+        tqdm(
+            total=len(jobs),
+            desc=f"rollouts {spec.run or spec.kind}",
+            unit="rollout",
+            disable=not progress,
+        ) as bar,
+    ):
+        tasks = [[jobs[i] for i in share] for share in shares]
+        for share, rows in zip(shares, pool.imap(_run_jobs, tasks), strict=True):
+            for i, row in zip(share, rows, strict=True):
+                results[i] = row
+            bar.update(len(rows))
     return results
 
 

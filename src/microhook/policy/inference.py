@@ -1,6 +1,7 @@
 """Inference API: ``Policy.load(RUN)`` then ``policy.act(image)``.
 
-``act`` runs backbone + head on one 384x384 RGB frame and returns the action chunk in
+``act`` runs backbone + head on one 384x384 RGB frame (``act_batch`` on the frames of
+several rollouts at once) and returns the action chunk in
 {C} (um, denormalised with the training split's statistics) with what there is to
 visualise: the object attention map, its centroid, the predicted progress and the
 modulation weights. HLF keeps its current stage between calls (``reset()`` starts a new
@@ -10,6 +11,7 @@ does not re-enter finished subtasks.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -97,29 +99,63 @@ class Policy:
         """Start a new rollout (HLF's stage goes back to coarse alignment)."""
         self.stage = 0
 
-    @torch.no_grad()
     def act(self, image: np.ndarray) -> PolicyOutput:
-        """The chunk for one uint8 (H, W, 3) RGB frame."""
+        """The chunk for one uint8 (H, W, 3) RGB frame (HLF: from the stage kept since
+        ``reset()``)."""
         if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
             raise ValueError(f"image: expected uint8 (H, W, 3), got {image.dtype} {image.shape}")
-        x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None]
+        (out,) = self.act_batch(image[None], [self.stage])
+        self.stage = out.stage if out.stage is not None else self.stage
+        return out
+
+    @torch.no_grad()
+    def act_batch(
+        self, images: np.ndarray, stages: Sequence[int] | None = None
+    ) -> list[PolicyOutput]:
+        """The chunks for a uint8 (B, H, W, 3) batch of frames from B rollouts, through the
+        backbone and heads as one batch, so that the backbone's matrix products run on B
+        rows at once (the cost per frame falls with B on a CPU and on a GPU).
+
+        Rows are independent: row i's output is the one ``act`` gives for frame i, up to
+        the order of floating-point sums. HLF's stage is per rollout, so the caller keeps
+        it: ``stages[i]`` is rollout i's stage so far (default 0) and each output's
+        ``stage`` the one it moved to; other methods ignore ``stages``.
+        """
+        if images.dtype != np.uint8 or images.ndim != 4 or images.shape[3] != 3:
+            raise ValueError(
+                f"images: expected uint8 (B, H, W, 3), got {images.dtype} {images.shape}"
+            )
+        batch = len(images)
+        if stages is not None and len(stages) != batch:
+            raise ValueError(f"stages: expected {batch} (one per image), got {len(stages)}")
+        x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2)
         features = self.backbone(x)
         if isinstance(self.model, HLFModel):
             logits = self.model.selector(features)
-            self.stage = max(self.stage, int(logits.argmax(dim=1)))
-            chunk = self.model.stages[self.stage](features)[0]
-            return PolicyOutput(self._denormalise(chunk), stage=self.stage)
-        chunk, visual, _, _ = self.model(features)
-        out = PolicyOutput(self._denormalise(chunk))
+            chosen = logits.argmax(dim=1).tolist()
+            before = [0] * batch if stages is None else list(stages)
+            moved = [max(s, c) for s, c in zip(before, chosen, strict=True)]
+            stage = torch.tensor(moved)
+            chunks = features.new_zeros(batch, self.config.chunk, 3)
+            for s, policy in enumerate(self.model.stages):
+                rows = stage == s
+                if rows.any():
+                    chunks[rows] = policy(features[rows])[0]
+            return [
+                PolicyOutput(self._denormalise(chunks[i]), stage=moved[i]) for i in range(batch)
+            ]
+        chunks, visual, _, _ = self.model(features)
+        outputs = [PolicyOutput(self._denormalise(chunks[i])) for i in range(batch)]
         if visual.attention is not None:
-            out.attention = visual.attention[0].numpy()
-            out.centroid = visual.centroid[0].numpy()
-            out.progress = float(visual.progress[0])
-            out.w_global = float(visual.w_global[0])
-            out.w_local = float(visual.w_local[0])
-            out.global_tokens = visual.global_tokens[0].numpy()
-            out.local_tokens = visual.local_tokens[0].numpy()
-        return out
+            for i, out in enumerate(outputs):
+                out.attention = visual.attention[i].numpy()
+                out.centroid = visual.centroid[i].numpy()
+                out.progress = float(visual.progress[i])
+                out.w_global = float(visual.w_global[i])
+                out.w_local = float(visual.w_local[i])
+                out.global_tokens = visual.global_tokens[i].numpy()
+                out.local_tokens = visual.local_tokens[i].numpy()
+        return outputs
 
     def _denormalise(self, chunk: torch.Tensor) -> np.ndarray:
-        return self.stats.denormalize_actions(chunk[0].numpy().astype(np.float64))
+        return self.stats.denormalize_actions(chunk.numpy().astype(np.float64))

@@ -1,0 +1,158 @@
+"""``microhook bench evaluate``: closed-loop rollouts per second, one rollout at a time
+against batched, measured in the same run on the same rollouts.
+
+Each round runs the whole ``evaluate`` of the same jobs twice, unbatched
+(``batch_size=1``) then batched, so worker start-up (spawning, importing torch, loading
+the policy) is inside both timings, as it is for a user. The medians over rounds are
+reported with the outcomes of both paths, which must agree.
+
+Without a run directory a throwaway policy is built (``throwaway_run``): the cpu
+preset's MicroHookACT on its real backbone with a freshly initialised head. Its moves are
+meaningless, so its rollouts are capped (``max_cycles``, default 60) and mostly end at
+the time limit; speed does not depend on the weights.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from microhook.evaluate.rollout import RolloutConfig
+from microhook.evaluate.runner import (
+    BATCH_SIZES,
+    ControllerSpec,
+    evaluate,
+    protocol_jobs,
+)
+
+THROWAWAY_MAX_CYCLES = 60
+"""Rollout cap for the throwaway policy (9 s of simulated time), whose rollouts would
+otherwise all run to the 400-cycle limit."""
+
+
+def throwaway_run(run: Path, **changes: Any) -> Path:
+    """Write a run directory with an untrained head on the cpu preset (with ``changes``
+    to its PolicyConfig): config, ``best`` checkpoint and normalisation statistics, as
+    ``microhook train`` writes them, so that evaluation workers load it like any run.
+
+    The statistics make each call's first step a move of about 10 um along C-Z (so the
+    needle neither stops nor flies out of view), the rest small corrections.
+    """
+    from safetensors.torch import save_file
+
+    from microhook.data.dataset import NormStats
+    from microhook.policy.backbones.base import seeded_init
+    from microhook.policy.configuration_microhook import preset
+    from microhook.policy.modeling_microhook import build_model
+    from microhook.train.trainer import backbone_for
+
+    config = preset("cpu").replace(**changes)
+    backbone = backbone_for(config)
+    with seeded_init(config.seed):
+        model = build_model(config, backbone.out_channels, backbone.grid_size())
+    stats = NormStats((0.0, 0.0, 10.0), (2.0, 2.0, 2.0), 0.0, 1.0, config.chunk, 300.0, ())
+    (run / "best").mkdir(parents=True, exist_ok=True)
+    (run / "config.json").write_text(config.to_json())
+    state = {k: v.contiguous() for k, v in model.state_dict().items()}
+    save_file(state, run / "best" / "model.safetensors")
+    stats.save(run / "norm_stats.json")
+    return run
+
+
+def bench_evaluate(
+    repeats: int = 50,
+    run: str | None = None,
+    batch_size: str | None = None,
+    rollouts: str = "10",
+    workers: str | None = None,
+    max_cycles: str | None = None,
+    rounds: str = "3",
+    protocol: str = "paper",
+) -> dict[str, Any]:
+    """Median rollouts/s of the unbatched and the batched path and their ratio
+    (``repeats`` unused: one round is two whole evaluations; ``rounds`` sets how many).
+
+    ``run``: a training run directory (default: a throwaway policy, see the module).
+    ``rollouts``: the first N jobs of ``protocol``, taken setup by setup in turn.
+    ``batch_size``: default the cpu default (``BATCH_SIZES``); ``workers``: default
+    every core the process may run on.
+    """
+    from microhook.policy.configuration_microhook import PolicyConfig
+
+    n_workers = int(workers) if workers else len(os.sched_getaffinity(0))
+    batch = int(batch_size) if batch_size else BATCH_SIZES["cpu"]
+    n_rounds = int(rounds)
+    if n_rounds < 1:
+        raise ValueError(f"option 'rounds': expected at least 1, got {n_rounds}")
+    with tempfile.TemporaryDirectory() as tmp:
+        if run is None:
+            run_dir = throwaway_run(Path(tmp) / "throwaway")
+            cap = int(max_cycles) if max_cycles else THROWAWAY_MAX_CYCLES
+            source = "throwaway: cpu preset, untrained head (microhook.evaluate.bench)"
+        else:
+            run_dir = Path(run)
+            if not (run_dir / "config.json").is_file():
+                raise FileNotFoundError(f"option 'run': {run_dir} has no config.json")
+            cap = int(max_cycles) if max_cycles else None
+            source = str(run_dir)
+        config = PolicyConfig.load(run_dir / "config.json")
+        jobs = _interleaved(protocol_jobs(protocol))[: int(rollouts)]
+        spec = ControllerSpec("policy", str(run_dir))
+        rollout_config = RolloutConfig(max_cycles=cap)
+        load_before = os.getloadavg()[0]
+        seconds: dict[str, list[float]] = {"unbatched": [], "batched": []}
+        outcomes: dict[str, list[tuple[str, int]]] = {}
+        for _ in range(n_rounds):
+            for path, size in (("unbatched", 1), ("batched", batch)):
+                start = time.perf_counter()
+                rows = evaluate(
+                    spec,
+                    protocol,
+                    rollout_config,
+                    workers=n_workers,
+                    progress=False,
+                    jobs=jobs,
+                    batch_size=size,
+                )
+                seconds[path].append(time.perf_counter() - start)
+                outcomes[path] = [(r["outcome"], r["cycles"]) for r in rows]
+    rates = {path: len(jobs) / statistics.median(times) for path, times in seconds.items()}
+    return {
+        "benchmark": "evaluate",
+        "run": source,
+        "method": config.method,
+        "backbone": config.backbone,
+        "input_size": config.input_size,
+        "batch_size": batch,
+        "rollouts": len(jobs),
+        "workers": n_workers,
+        "torch_threads_per_worker": 1,
+        "max_cycles": cap,
+        "rounds": n_rounds,
+        "cycles_total": sum(c for _, c in outcomes["batched"]),
+        "unbatched_rollouts_per_s": round(rates["unbatched"], 4),
+        "batched_rollouts_per_s": round(rates["batched"], 4),
+        "ratio": round(rates["batched"] / rates["unbatched"], 3),
+        "seconds": {path: [round(t, 2) for t in times] for path, times in seconds.items()},
+        "same_outcomes": outcomes["unbatched"] == outcomes["batched"],
+        # other processes on the machine skew CPU timings; record how busy it was
+        "load_average_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],
+    }
+
+
+def _interleaved(jobs: list[tuple[str, int]]) -> list[tuple[str, int]]:
+    """The jobs taken one setup at a time in turn, so that a prefix covers every setup."""
+    by_setup: dict[str, list[tuple[str, int]]] = {}
+    for job in jobs:
+        by_setup.setdefault(job[0], []).append(job)
+    queues = list(by_setup.values())
+    out = []
+    while any(queues):
+        for queue in queues:
+            if queue:
+                out.append(queue.pop(0))
+    return out
