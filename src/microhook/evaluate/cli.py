@@ -38,6 +38,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--workers", type=int, help="worker processes (default: all cores)")
     parser.add_argument("--video", action="store_true", help="also write one MP4 per rollout")
     parser.add_argument(
+        "--batch-size",
+        type=int,
+        help="rollouts each worker steps in lockstep, their frames sent through the policy "
+        "as one batch (default: from the policy's device, 8 on a CPU; 1: one rollout at a "
+        "time). Outcomes do not depend on it; the expert always runs one at a time",
+    )
+    parser.add_argument(
         "--executed-steps",
         type=int,
         help="chunk steps executed per policy call, so the policy is called every N cycles "
@@ -76,6 +83,8 @@ def _evaluate(args: argparse.Namespace) -> int:
                 f"--executed-steps {args.executed_steps}: expected 1 to the run's chunk ({chunk})"
             )
         config = replace(config, executed_steps=args.executed_steps)
+    if args.batch_size is not None and args.batch_size < 1:
+        raise ValueError(f"--batch-size {args.batch_size}: expected at least 1")
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -86,6 +95,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         workers=args.workers,
         jobs=protocol_jobs(args.protocol, args.per_setup),
         video_dir=out / "videos" if args.video else None,
+        batch_size=args.batch_size,
     )
     seconds = time.perf_counter() - start
     summary = {

@@ -77,10 +77,10 @@ class ControllerSpec:
 
 
 BATCH_SIZES: dict[str, int] = {"cpu": 8, "cuda": 32}
-"""Default rollouts per batch by the policy's device type. On a 2-core CPU one torch
-thread per worker runs the cpu preset's backbone at 8 frames about 3x faster per frame
-than at 1, and larger batches gain little more (docs/evaluation.md); a GPU is only kept
-busy by larger batches."""
+"""Default rollouts per batch by the policy's device type. A GPU is only kept busy by
+many frames at once. On a CPU the cpu preset's ViT at 257 tokens already fills a core at
+batch 1, so 8 gains little there (measured in docs/evaluation.md) but costs nothing in
+outcomes and keeps memory small (8 envs and their frames per worker)."""
 
 
 def default_batch_size(device: str) -> int:
