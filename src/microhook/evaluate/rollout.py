@@ -9,6 +9,9 @@ use the evaluation needle, not the demonstration one.
 Outcome: the simulator's success or failure cause (FME bent or pushed, tip out of view,
 passed beside the loop, time limit), plus premature stopping: the needle has moved less
 than ``stop_motion_um`` over the last ``stop_cycles`` cycles before succeeding.
+
+``rollout`` runs one rollout; ``rollout_batch`` runs several in lockstep, one batched
+policy call per round for every env still running, with the same rules per env.
 """
 
 from __future__ import annotations
