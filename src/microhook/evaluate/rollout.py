@@ -16,7 +16,7 @@ policy call per round for every env still running, with the same rules per env.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -196,7 +196,7 @@ class BatchController(Protocol):
 
 def rollout_batch(
     controller: BatchController,
-    jobs: list[tuple[str, int]],
+    jobs: Iterable[tuple[str, int]],
     batch_size: int,
     config: RolloutConfig = RolloutConfig(),
     record_frames: bool = False,
@@ -206,28 +206,29 @@ def rollout_batch(
     """Run the rollouts ``jobs`` ((setup, seed) each) with up to ``batch_size`` envs in
     lockstep: each round, one ``act_batch`` call on every running env's frame, then each
     env executes its own chunk. An env whose episode ended hands its slot to the next job,
-    so the batch stays full until the jobs run out.
+    so the batch stays full until the jobs run out; ``jobs`` is read lazily, one job per
+    freed slot, so it may be fed by other workers' progress.
 
     Each env has its own seed and RNG and each row of a batch is computed independently,
     so a rollout's result does not depend on its batch or its neighbours (up to the order
     of floating-point sums in the policy). Returns, in job order, ``on_finish(i, result)``
-    of each rollout (default: the result itself), called as soon as it ends so that its
+    of each rollout i (default: the result itself), called as soon as it ends so that its
     frames can be written and freed.
     """
     if batch_size < 1:
         raise ValueError(f"batch_size: expected at least 1, got {batch_size}")
     finish = on_finish or (lambda _, result: result)
-    results: list[Any] = [None] * len(jobs)
-    waiting = iter(range(len(jobs)))
+    results: dict[int, Any] = {}
+    waiting = enumerate(jobs)
     running: dict[int, _Episode] = {}
 
     def fill() -> None:
         while len(running) < batch_size:
-            i = next(waiting, None)
-            if i is None:
+            job = next(waiting, None)
+            if job is None:
                 return
+            i, (setup, seed) = job
             controller.start(i)
-            setup, seed = jobs[i]
             running[i] = _Episode(setup, seed, config, record_frames, False, env_factory)
 
     fill()
@@ -239,4 +240,4 @@ def rollout_batch(
             if running[i].execute(output):
                 results[i] = finish(i, running.pop(i).finish())
         fill()
-    return results
+    return [results[i] for i in range(len(results))]

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -164,7 +165,13 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(
-    spec: ControllerSpec, config: RolloutConfig, video_dir: str | None, batch_size: int | None
+    spec: ControllerSpec,
+    config: RolloutConfig,
+    video_dir: str | None,
+    batch_size: int | None,
+    jobs: list[tuple[str, int]],
+    claimed: Any,
+    done: Any,
 ) -> None:
     import torch
 
@@ -174,19 +181,25 @@ def _init_worker(
         if spec.kind == "policy"
         else ExpertController(spec.expert)
     )
-    _WORKER["controller"] = controller
     if isinstance(controller, ExpertController):
         config = replace(config, executed_steps=EXPERT_EXECUTED_STEPS)
         batch_size = 1
     elif batch_size is None:
         batch_size = default_batch_size(controller.device)
-    _WORKER["config"] = config
-    _WORKER["video_dir"] = video_dir
-    _WORKER["batch_size"] = batch_size
+    _WORKER.update(
+        controller=controller,
+        config=config,
+        video_dir=video_dir,
+        batch_size=batch_size,
+        jobs=jobs,
+        claimed=claimed,
+        done=done,
+    )
 
 
-def _row(result: RolloutResult, video_dir: str | None) -> dict[str, Any]:
-    """A rollout as saved in ``rollouts.json``, its video written when asked."""
+def _finished(result: RolloutResult, video_dir: str | None) -> dict[str, Any]:
+    """A rollout as saved in ``rollouts.json``, its video written when asked, counted
+    for the progress bar as soon as it ends."""
     row = {
         **result.summary(),
         "positions_C": result.positions_C.tolist(),
@@ -203,27 +216,57 @@ def _row(result: RolloutResult, video_dir: str | None) -> dict[str, Any]:
         labels[-1] += f" {result.outcome}"
         write_video(Path(video_dir) / name, result.frames, 1.0 / period, labels)
         row["video"] = name
+    with _WORKER["done"].get_lock():
+        _WORKER["done"].value += 1
     return row
 
 
-def _run_jobs(jobs: list[tuple[str, int]]) -> list[dict[str, Any]]:
-    """One worker's share of the rollouts, batched unless its batch size is 1."""
+def _claim() -> Iterator[tuple[int, tuple[str, int]]]:
+    """The jobs no worker has taken yet, one at a time (so a worker whose rollouts end
+    early takes more, and none idles while another has a queue)."""
+    jobs, claimed = _WORKER["jobs"], _WORKER["claimed"]
+    while True:
+        with claimed.get_lock():
+            index = claimed.value
+            claimed.value += 1
+        if index >= len(jobs):
+            return
+        yield index, jobs[index]
+
+
+def _run_worker(_: int) -> list[tuple[int, dict[str, Any]]]:
+    """This worker's rollouts, (job index, row) each: one at a time when its batch size is
+    1 (and for the expert), else in lockstep batches refilled from the shared jobs."""
     config: RolloutConfig = _WORKER["config"]
     video_dir = _WORKER["video_dir"]
     controller = _WORKER["controller"]
+    record = bool(video_dir)
     if _WORKER["batch_size"] == 1:
         return [
-            _row(rollout(controller, setup, seed, config, record_frames=bool(video_dir)), video_dir)
-            for setup, seed in jobs
+            (
+                i,
+                _finished(
+                    rollout(controller, setup, seed, config, record_frames=record), video_dir
+                ),
+            )
+            for i, (setup, seed) in _claim()
         ]
-    return rollout_batch(
+    indices: list[int] = []
+
+    def jobs() -> Iterator[tuple[str, int]]:
+        for index, job in _claim():
+            indices.append(index)
+            yield job
+
+    rows = rollout_batch(
         controller,
-        jobs,
+        jobs(),
         _WORKER["batch_size"],
         config,
-        record_frames=bool(video_dir),
-        on_finish=lambda _, result: _row(result, video_dir),
+        record_frames=record,
+        on_finish=lambda _, result: _finished(result, video_dir),
     )
+    return list(zip(indices, rows, strict=True))
 
 
 def evaluate(
@@ -239,9 +282,10 @@ def evaluate(
     """Run every rollout of ``protocol`` (or ``jobs``), in parallel over the cores;
     with ``video_dir``, each rollout's microscope view is also written there as MP4.
 
-    Each worker takes every ``workers``-th job and runs a policy's share in batches of
-    ``batch_size`` rollouts (default: ``default_batch_size`` of the policy's device; 1:
-    one at a time). Results come back in job order and do not depend on the split.
+    Each worker takes the next job not yet taken whenever it has room, and runs a
+    policy's rollouts in lockstep batches of ``batch_size`` (default:
+    ``default_batch_size`` of the policy's device; 1: one at a time). Results come back
+    in job order; which worker or batch ran a rollout does not change it.
     """
     config = config or RolloutConfig()
     if batch_size is not None and batch_size < 1:
@@ -252,16 +296,10 @@ def evaluate(
         Path(video_dir).mkdir(parents=True, exist_ok=True)
     jobs = jobs if jobs is not None else protocol_jobs(protocol)
     workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
-    # One share per worker when batched (its batch refills itself); one job per task
-    # otherwise, so that the progress bar moves with each rollout.
-    shares = (
-        [list(range(w, len(jobs), workers)) for w in range(workers)]
-        if batch_size != 1 and spec.kind == "policy"
-        else [[i] for i in range(len(jobs))]
-    )
     context = mp.get_context("spawn")
+    claimed, done = context.Value("q", 0), context.Value("q", 0)
     video = None if video_dir is None else str(video_dir)
-    initargs = (spec, config, video, batch_size)
+    initargs = (spec, config, video, batch_size, jobs, claimed, done)
     results: list[dict[str, Any]] = [{} for _ in jobs]
     with (
         context.Pool(workers, initializer=_init_worker, initargs=initargs) as pool,
@@ -272,11 +310,14 @@ def evaluate(
             disable=not progress,
         ) as bar,
     ):
-        tasks = [[jobs[i] for i in share] for share in shares]
-        for share, rows in zip(shares, pool.imap(_run_jobs, tasks), strict=True):
-            for i, row in zip(share, rows, strict=True):
+        shares = pool.map_async(_run_worker, range(workers), chunksize=1)
+        while not shares.ready():
+            shares.wait(1.0)
+            bar.update(done.value - bar.n)
+        for share in shares.get():  # re-raises a worker's error here
+            for i, row in share:
                 results[i] = row
-            bar.update(len(rows))
+        bar.update(done.value - bar.n)
     return results
 
 
