@@ -79,9 +79,10 @@ class ControllerSpec:
 
 BATCH_SIZES: dict[str, int] = {"cpu": 8, "cuda": 32}
 """Default rollouts per batch by the policy's device type. A GPU is only kept busy by
-many frames at once. On a CPU the cpu preset's ViT at 257 tokens already fills a core at
-batch 1, so 8 gains little there (measured in docs/evaluation.md) but costs nothing in
-outcomes and keeps memory small (8 envs and their frames per worker)."""
+many frames at once (32 is not measured: no GPU was lent to this work). On a CPU the
+cpu preset's ViT at 257 tokens already fills a core at batch 1, so 8 gains little there
+(measured in docs/evaluation.md) but costs nothing in outcomes and keeps memory small
+(8 envs and their frames per worker)."""
 
 
 def default_batch_size(device: str) -> int:
