@@ -8,12 +8,19 @@ Protocols (fixed seeds, the same for every method, so comparisons are paired):
 Evaluation seeds start at ``EVAL_SEED_BASE`` and never meet the demonstrations' seeds
 (collection counts up from 0). Hard Position's blocks follow the seed, so consecutive
 seeds test the blocks in sequence, as the paper does.
+
+A policy's rollouts run batched: each worker process steps ``batch_size`` envs in
+lockstep and sends their frames through the backbone and heads as one batch
+(``rollout.rollout_batch``); ``batch_size=1`` runs one rollout at a time (the unbatched
+path, ``rollout.rollout``). The scripted expert has nothing to batch and always runs one
+at a time.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -22,7 +29,7 @@ import numpy as np
 from tqdm import tqdm
 
 from microhook.evaluate.metrics import wilson_interval
-from microhook.evaluate.rollout import RolloutConfig, rollout
+from microhook.evaluate.rollout import RolloutConfig, RolloutResult, rollout, rollout_batch
 from microhook.sim.config import BUILTIN_SETUPS
 
 if TYPE_CHECKING:
@@ -70,19 +77,57 @@ class ControllerSpec:
     """The expert's operator model (default: ``ExpertConfig()``)."""
 
 
+BATCH_SIZES: dict[str, int] = {"cpu": 8, "cuda": 32}
+"""Default rollouts per batch by the policy's device type. A GPU is only kept busy by
+many frames at once (32 is not measured: no GPU was lent to this work). On a CPU the
+cpu preset's ViT at 257 tokens already fills a core at batch 1, so 8 gains little there
+(measured in docs/evaluation.md) but costs nothing in outcomes and keeps memory small
+(8 envs and their frames per worker)."""
+
+
+def default_batch_size(device: str) -> int:
+    """Rollouts per batch for a policy on ``device`` (a torch device string)."""
+    kind = device.split(":")[0]
+    if kind not in BATCH_SIZES:
+        raise ValueError(
+            f"device {device!r}: no default batch size; expected one of "
+            f"{sorted(BATCH_SIZES)} or an explicit batch_size"
+        )
+    return BATCH_SIZES[kind]
+
+
 class PolicyController:
-    """A trained Policy as a rollout controller (it sees the image only)."""
+    """A trained Policy as a rollout controller (it sees the image only), for one
+    rollout at a time (``reset``/``act``) or a batch of them (``start``/``act_batch``)."""
 
     def __init__(self, run: str, checkpoint: str) -> None:
         from microhook.policy.inference import Policy
 
         self.policy = Policy.load(Path(run), checkpoint)
+        self.stages: dict[int, int] = {}
+        """HLF's stage per batched rollout."""
+
+    @property
+    def device(self) -> str:
+        return str(self.policy.backbone.mean_px.device)
 
     def reset(self) -> None:
         self.policy.reset()
 
     def act(self, image: np.ndarray, info: dict[str, Any]) -> Any:
         return self.policy.act(image)
+
+    def start(self, rollout: int) -> None:
+        self.stages[rollout] = 0
+
+    def act_batch(
+        self, rollouts: list[int], images: np.ndarray, infos: list[dict[str, Any]]
+    ) -> list[Any]:
+        outputs = self.policy.act_batch(images, [self.stages[i] for i in rollouts])
+        for i, output in zip(rollouts, outputs, strict=True):
+            if output.stage is not None:
+                self.stages[i] = output.stage
+        return outputs
 
 
 @dataclass
@@ -120,26 +165,42 @@ class ExpertController:
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(spec: ControllerSpec, config: RolloutConfig, video_dir: str | None) -> None:
+def _init_worker(
+    spec: ControllerSpec,
+    config: RolloutConfig,
+    video_dir: str | None,
+    batch_size: int | None,
+    jobs: list[tuple[str, int]],
+    claimed: Any,
+    done: Any,
+) -> None:
     import torch
 
     torch.set_num_threads(1)
-    _WORKER["controller"] = (
+    controller = (
         PolicyController(spec.run, spec.checkpoint)
         if spec.kind == "policy"
         else ExpertController(spec.expert)
     )
-    _WORKER["config"] = config
-    _WORKER["video_dir"] = video_dir
-
-
-def _run_job(job: tuple[str, int]) -> dict[str, Any]:
-    setup, seed = job
-    config: RolloutConfig = _WORKER["config"]
-    if _WORKER["controller"].__class__ is ExpertController:
+    if isinstance(controller, ExpertController):
         config = replace(config, executed_steps=EXPERT_EXECUTED_STEPS)
-    video_dir = _WORKER["video_dir"]
-    result = rollout(_WORKER["controller"], setup, seed, config, record_frames=bool(video_dir))
+        batch_size = 1
+    elif batch_size is None:
+        batch_size = default_batch_size(controller.device)
+    _WORKER.update(
+        controller=controller,
+        config=config,
+        video_dir=video_dir,
+        batch_size=batch_size,
+        jobs=jobs,
+        claimed=claimed,
+        done=done,
+    )
+
+
+def _finished(result: RolloutResult, video_dir: str | None) -> dict[str, Any]:
+    """A rollout as saved in ``rollouts.json``, its video written when asked, counted
+    for the progress bar as soon as it ends."""
     row = {
         **result.summary(),
         "positions_C": result.positions_C.tolist(),
@@ -149,13 +210,64 @@ def _run_job(job: tuple[str, int]) -> dict[str, Any]:
     if video_dir:
         from microhook.evaluate.video import write_video
 
+        setup, seed = result.setup, result.seed
         name = f"{setup}_{seed}.mp4"
         period = result.time_s / max(result.cycles, 1)
         labels = [f"{setup} {seed} t={i * period:.2f}s" for i in range(len(result.frames))]
         labels[-1] += f" {result.outcome}"
         write_video(Path(video_dir) / name, result.frames, 1.0 / period, labels)
         row["video"] = name
+    with _WORKER["done"].get_lock():
+        _WORKER["done"].value += 1
     return row
+
+
+def _claim() -> Iterator[tuple[int, tuple[str, int]]]:
+    """The jobs no worker has taken yet, one at a time (so a worker whose rollouts end
+    early takes more, and none idles while another has a queue)."""
+    jobs, claimed = _WORKER["jobs"], _WORKER["claimed"]
+    while True:
+        with claimed.get_lock():
+            index = claimed.value
+            claimed.value += 1
+        if index >= len(jobs):
+            return
+        yield index, jobs[index]
+
+
+def _run_worker(_: int) -> list[tuple[int, dict[str, Any]]]:
+    """This worker's rollouts, (job index, row) each: one at a time when its batch size is
+    1 (and for the expert), else in lockstep batches refilled from the shared jobs."""
+    config: RolloutConfig = _WORKER["config"]
+    video_dir = _WORKER["video_dir"]
+    controller = _WORKER["controller"]
+    record = bool(video_dir)
+    if _WORKER["batch_size"] == 1:
+        return [
+            (
+                i,
+                _finished(
+                    rollout(controller, setup, seed, config, record_frames=record), video_dir
+                ),
+            )
+            for i, (setup, seed) in _claim()
+        ]
+    indices: list[int] = []
+
+    def jobs() -> Iterator[tuple[str, int]]:
+        for index, job in _claim():
+            indices.append(index)
+            yield job
+
+    rows = rollout_batch(
+        controller,
+        jobs(),
+        _WORKER["batch_size"],
+        config,
+        record_frames=record,
+        on_finish=lambda _, result: _finished(result, video_dir),
+    )
+    return list(zip(indices, rows, strict=True))
 
 
 def evaluate(
@@ -166,26 +278,47 @@ def evaluate(
     progress: bool = True,
     jobs: list[tuple[str, int]] | None = None,
     video_dir: Path | None = None,
+    batch_size: int | None = None,
 ) -> list[dict[str, Any]]:
     """Run every rollout of ``protocol`` (or ``jobs``), in parallel over the cores;
-    with ``video_dir``, each rollout's microscope view is also written there as MP4."""
+    with ``video_dir``, each rollout's microscope view is also written there as MP4.
+
+    Each worker takes the next job not yet taken whenever it has room, and runs a
+    policy's rollouts in lockstep batches of ``batch_size`` (default:
+    ``default_batch_size`` of the policy's device; 1: one at a time). Results come back
+    in job order; which worker or batch ran a rollout does not change it.
+    """
     config = config or RolloutConfig()
+    if batch_size is not None and batch_size < 1:
+        raise ValueError(
+            f"batch_size: expected at least 1 (or None for the default), got {batch_size}"
+        )
     if video_dir is not None:
         Path(video_dir).mkdir(parents=True, exist_ok=True)
     jobs = jobs if jobs is not None else protocol_jobs(protocol)
     workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
     context = mp.get_context("spawn")
+    claimed, done = context.Value("q", 0), context.Value("q", 0)
     video = None if video_dir is None else str(video_dir)
-    with context.Pool(workers, initializer=_init_worker, initargs=(spec, config, video)) as pool:
-        results = list(
-            tqdm(
-                pool.imap(_run_job, jobs),
-                total=len(jobs),
-                desc=f"rollouts {spec.run or spec.kind}",
-                unit="rollout",
-                disable=not progress,
-            )
-        )
+    initargs = (spec, config, video, batch_size, jobs, claimed, done)
+    results: list[dict[str, Any]] = [{} for _ in jobs]
+    with (
+        context.Pool(workers, initializer=_init_worker, initargs=initargs) as pool,
+        tqdm(
+            total=len(jobs),
+            desc=f"rollouts {spec.run or spec.kind}",
+            unit="rollout",
+            disable=not progress,
+        ) as bar,
+    ):
+        shares = pool.map_async(_run_worker, range(workers), chunksize=1)
+        while not shares.ready():
+            shares.wait(1.0)
+            bar.update(done.value - bar.n)
+        for share in shares.get():  # re-raises a worker's error here
+            for i, row in share:
+                results[i] = row
+        bar.update(done.value - bar.n)
     return results
 
 
