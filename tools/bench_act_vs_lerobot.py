@@ -12,7 +12,8 @@ tokens, BatchNorm statistics frozen) with random weights (timing only; no downlo
 Neither gets a robot-state token (ours has no state input; LeRobot's ``observation.state``
 is not declared as a feature, so it adds no token).
 
-Measured, alternating ours and theirs in every repeat (the order flips each repeat):
+Measured, alternating ours and theirs in every repeat (the order flips each repeat), the
+policy calls first (both in eval mode, before any training step), then the training steps:
 
 * training step, batch 32: from a batch as each library's training loop holds it (ours:
   uint8 frames, normalised in the backbone; LeRobot: float frames in [0, 1] through its
@@ -299,20 +300,28 @@ def main() -> None:
     busy_before = other_processes()
     times: dict[str, list[float]] = {k: [] for k in ("ours_train", "theirs_train")}
     times |= {k: [] for k in ("ours_call", "theirs_call")}
+
+    def to_inference() -> None:
+        # what Policy.load gives and LeRobot's select_action does itself: eval mode
+        backbone.eval()
+        model.eval()
+        policy.reset()
+
+    # policy calls first, on models no training step has touched (as at deployment)
     pairs = [
+        ("call", ours_call, theirs_call, to_inference, args.call_repeats, float("inf")),
         ("train", ours_train, theirs_train, None, args.train_repeats, args.max_train_seconds),
-        ("call", ours_call, theirs_call, policy.reset, args.call_repeats, float("inf")),
     ]
     start = time.perf_counter()
     for name, ours, theirs, reset, repeats, budget in pairs:
         section_start = time.perf_counter()
         for _ in range(args.warmup):
-            ours()
-            if reset is not None:
-                reset()
-            theirs()
+            for fn in (ours, theirs):
+                if reset is not None:
+                    reset()
+                fn()
         for i in range(repeats):
-            order = [("ours", ours, None), ("theirs", theirs, reset)]
+            order = [("ours", ours, reset), ("theirs", theirs, reset)]
             if i % 2:
                 order.reverse()
             for who, fn, rst in order:
