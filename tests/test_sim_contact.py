@@ -30,6 +30,16 @@ def thread_vertically(offset_xy, setup="standard", seed=1, needle=None, step=4.0
     raise AssertionError("the path never ended")
 
 
+def start_on_the_ray_through_the_loop(env, seed, height=60.0):
+    """Reset ``env`` with the tip ``height`` um above the loop, image-aligned with its
+    centre (on the camera ray through it), as the paper's approach arrives."""
+    env.reset(seed=seed)
+    scene = env.unwrapped.scene
+    x_C, y_C, _ = scene.camera.to_camera(scene.loop_center_R)
+    tip = np.round(scene.camera.point_on_ray_at_height(x_C, y_C, scene.loop_center_R[2] - height))
+    env.reset(seed=seed, options={"tip_R": tip})
+
+
 @pytest.mark.parametrize("needle", ["demo", "eval"])
 @pytest.mark.parametrize("seed", [1, 7])
 def test_through_the_centre_succeeds(needle, seed):
@@ -70,12 +80,7 @@ def test_far_off_onto_the_thread_pushes_it():
 def test_approach_along_the_optical_axis_touches_the_far_inner_edge():
     """Stage 3 of the strategy: advancing along C's Z ends in contact with the rim."""
     env = gymnasium.make("microhook/Hooking-v0", noise=False)
-    env.reset(seed=3)
-    scene = env.unwrapped.scene
-    cam = scene.camera
-    x_C, y_C, _ = cam.to_camera(scene.loop_center_R)
-    tip = np.round(cam.point_on_ray_at_height(x_C, y_C, scene.loop_center_R[2] - 60.0))
-    env.reset(seed=3, options={"tip_R": tip})
+    start_on_the_ray_through_the_loop(env, seed=3)
     for _ in range(100):
         _, _, terminated, _, info = env.step(np.array([0.0, 0.0, 2.0]))
         if info["rim_contact"]:
@@ -156,11 +161,7 @@ def test_creeping_along_the_optical_axis_long_after_the_contact_fails(model):
     setup = load_setup("standard")
     setup = setup.replace(fme=dataclasses.replace(setup.fme, contact_model=model))
     env = gymnasium.make("microhook/Hooking-v0", setup=setup, noise=False)
-    env.reset(seed=3)
-    scene = env.unwrapped.scene
-    x_C, y_C, _ = scene.camera.to_camera(scene.loop_center_R)
-    tip = np.round(scene.camera.point_on_ray_at_height(x_C, y_C, scene.loop_center_R[2] - 60.0))
-    env.reset(seed=3, options={"tip_R": tip})
+    start_on_the_ray_through_the_loop(env, seed=3)
     for _ in range(200):
         _, _, terminated, truncated, info = env.step(np.array([0.0, 0.0, 2.0]))
         if terminated or truncated:
@@ -172,11 +173,7 @@ def test_mechanics_a_rim_wedged_by_the_point_moves_in_the_image():
     """On the cone the taper wedges the rim down (drag >= K u tan(alpha - phi)), and the
     drag, seen through the tilted camera, moves the loop along the image's v."""
     env = gymnasium.make("microhook/Hooking-v0", setup=mechanics_setup(), noise=False)
-    env.reset(seed=3)
-    scene = env.unwrapped.scene
-    x_C, y_C, _ = scene.camera.to_camera(scene.loop_center_R)
-    tip = np.round(scene.camera.point_on_ray_at_height(x_C, y_C, scene.loop_center_R[2] - 60.0))
-    env.reset(seed=3, options={"tip_R": tip})
+    start_on_the_ray_through_the_loop(env, seed=3)
     for _ in range(100):
         _, _, terminated, _, info = env.step(np.array([0.0, 0.0, 2.0]))
         if info["rim_contact"] and info["deflection_R"][2] > 5.0:

@@ -131,18 +131,7 @@ class ContactModel:
                 state.outcome = SUCCESS
             return
         depth = tip[2] - (rest[2] - cfg.thickness_um / 2.0)
-        material = float(scene.fme.material_sdf(np.array(xi), np.array(eta)))
-        if material < radius:
-            state.contact = True
-            # The electrode is pressed down with the needle point.
-            state.drag_um = 0.0
-            state.deflection_R = np.array([0.0, 0.0, depth])
-            if depth > cfg.max_push_um:
-                state.outcome = FME_PUSHED
-            return
-        self._relax()
-        if depth > self.miss_depth:
-            state.outcome = MISSED
+        self._press_or_miss(float(xi), float(eta), depth, radius, cfg.max_push_um)
 
     def _mechanics_step(self, previous: np.ndarray, tip: np.ndarray) -> None:
         scene, cfg, state, mech = self.scene, self.cfg, self.state, self.mechanics
@@ -171,13 +160,25 @@ class ContactModel:
             if tip[2] - (rest[2] + drag) >= self.success_depth:
                 state.outcome = SUCCESS
             return
-        material = float(scene.fme.material_sdf(np.array(xi), np.array(eta)))
-        if depth > 0.0 and material < float(scene.needle.radius_at(depth)):
+        if depth <= 0.0:
+            self._relax()
+            return
+        radius = float(scene.needle.radius_at(depth))
+        self._press_or_miss(float(xi), float(eta), depth, radius, mech.bend_drag_um)
+
+    def _press_or_miss(
+        self, xi: float, eta: float, depth: float, radius: float, push_limit: float
+    ) -> None:
+        """The axis is outside the hole, the point ``depth`` below the resting top face:
+        over the electrode the needle presses it down (pushed beyond ``push_limit``),
+        beside it the point passes it (a miss ``miss_depth`` below)."""
+        state = self.state
+        material = float(self.scene.fme.material_sdf(np.array(xi), np.array(eta)))
+        if material < radius:
             state.contact = True
-            # Pressed from above, the electrode goes down with the needle point.
             state.drag_um = 0.0
             state.deflection_R = np.array([0.0, 0.0, depth])
-            if depth > mech.bend_drag_um:
+            if depth > push_limit:
                 state.outcome = FME_PUSHED
             return
         self._relax()
