@@ -9,6 +9,7 @@ bytes it would have computed.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -21,7 +22,14 @@ def microhook_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     features land in one session directory, never in the user's ``~/.cache``, and a
     feature computed by one test is a cache hit for the next. Tests about computing
     into an empty cache make their own ``FeatureCache(tmp_path)``."""
-    root = tmp_path_factory.mktemp("microhook_cache")
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        # The workers of one `pytest -n` run share the directory above their own basetemp:
+        # the cache is content-addressed and written atomically, so a feature one worker
+        # computed is a hit for the other, and two writing the same entry keep one copy.
+        root = tmp_path_factory.getbasetemp().parent / "microhook_cache"
+        root.mkdir(exist_ok=True)
+    else:
+        root = tmp_path_factory.mktemp("microhook_cache")
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv("MICROHOOK_CACHE", str(root))
         yield root

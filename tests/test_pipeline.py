@@ -10,6 +10,10 @@ import pytest
 
 from microhook.cli import main
 
+# The preset's ViT on a 112 px input (8x8 tokens, a quarter of the preset's cost): these
+# tests are about the pipeline, not the backbone (tests/test_backbones.py).
+SMALL_BACKBONE = ("--set", "input_size=112")
+
 
 @pytest.mark.slow
 def test_reproduce_tiny_end_to_end(tmp_path, demos):
@@ -29,6 +33,7 @@ def test_reproduce_tiny_end_to_end(tmp_path, demos):
         "1",
         "--max-cycles",
         "12",
+        *SMALL_BACKBONE,
         "--stages",
         "collect",
         "train",
@@ -40,6 +45,8 @@ def test_reproduce_tiny_end_to_end(tmp_path, demos):
     table = results["table_I_paper_protocol"]["microhookact"]
     assert table["overall"]["rollouts"] == 5
     assert results["training_seconds"]["microhookact"] > 0
+    run_config = json.loads((out / "runs" / "microhookact" / "config.json").read_text())
+    assert run_config["input_size"] == 112  # --set reached the trained config
     evaluated = json.loads((out / "stages" / "evaluate.done").read_text())
     assert set(evaluated["seconds"]) == {"microhookact/paper", "expert/paper"}
     assert set(table) == {
@@ -89,6 +96,7 @@ def test_reproduce_all_methods_trains_side_by_side(tmp_path, demos):
     shutil.copytree(demos, out / "demos")
     args = ["reproduce", "--out", str(out), "--all-methods", "--episodes", "3", "--epochs", "1",
             "--val-episodes", "1", "--rollouts-per-setup", "1", "--max-cycles", "8",
+            "--table-two-frames", "5", *SMALL_BACKBONE,
             "--stages", "collect", "train", "evaluate", "report"]  # fmt: skip
     assert main(args) == 0
     trained = json.loads((out / "stages" / "train.done").read_text())
@@ -143,7 +151,7 @@ def test_stage_markers_record_their_scope(tmp_path, capsys):
 def test_train_scope_grows_with_all_methods():
     import argparse
 
-    from microhook.reproduce import PipelineOptions, add_parser, stage_scope
+    from microhook.reproduce import PipelineOptions, add_parser, method_config, stage_scope
 
     parser = argparse.ArgumentParser()
     add_parser(parser.add_subparsers())
@@ -153,6 +161,19 @@ def test_train_scope_grows_with_all_methods():
     assert stage_scope("train", plain)["methods"] == ["microhookact"]
     assert "microhookact_cnn" in stage_scope("train", every)["methods"]
     assert stage_scope("evaluate", plain) != stage_scope("evaluate", every)
+    # --set reaches every method's config and the scope of the stages it changes; without
+    # it the scope is what older markers recorded.
+    small = PipelineOptions.from_namespace(
+        parser.parse_args(["reproduce", "--set", "input_size=112", "--table-two-frames", "5"])
+    )
+    assert small.policy_overrides == ("input_size=112",)
+    for stage in ("train", "correct", "evaluate", "report"):
+        assert stage_scope(stage, small)["overrides"] == ["input_size=112"]
+        assert "overrides" not in stage_scope(stage, plain)
+    assert stage_scope("report", small)["table_two_frames"] == 5
+    assert "table_two_frames" not in stage_scope("report", plain)
+    assert method_config("microact3d", "cpu", small.policy_overrides).input_size == 112
+    assert method_config("microact3d", "cpu").backbone == "efficientnet_lite0"
 
 
 @pytest.mark.slow
@@ -166,7 +187,7 @@ def test_reproduce_with_corrections_evaluates_the_last_round(tmp_path, demos):
     args = ["reproduce", "--out", str(out), "--episodes", "3", "--epochs", "1",
             "--val-episodes", "1", "--rollouts-per-setup", "1", "--max-cycles", "40",
             "--corrections", "2", "--correction-rollouts", "2",
-            "--correction-epochs", "1"]  # fmt: skip
+            "--correction-epochs", "1", *SMALL_BACKBONE]  # fmt: skip
     stages = ["--stages", "collect", "train", "correct", "evaluate", "report"]
     assert main([*args, *stages]) == 0
     rounds = [out / "data" / f"microhookact_round{r}" for r in (1, 2)]
@@ -213,5 +234,9 @@ def test_pipeline_options_refuse_bad_values_by_name(capsys):
         PipelineOptions(max_cycles=0)
     with pytest.raises(ValueError, match="stage 'deploy'"):
         PipelineOptions(redo=("deploy",))
+    with pytest.raises(ValueError, match="--set 'no_such_field=1': expected KEY=VALUE"):
+        PipelineOptions(policy_overrides=("no_such_field=1",))
+    with pytest.raises(ValueError, match="--table-two-frames 0: expected at least 1"):
+        PipelineOptions(table_two_frames=0)
     assert main(["reproduce", "--corrections", "-1"]) == 2
     assert "--corrections -1: expected at least 0" in capsys.readouterr().err

@@ -150,14 +150,14 @@ def test_gradients_reach_slot_and_attention_through_the_action_loss_alone():
 
 def test_policy_overfits_a_tiny_batch():
     torch.manual_seed(0)
-    model = build_model(SMALL, in_channels=24, grid=(16, 16))
-    feats = torch.randn(8, 24, 16, 16)
+    model = build_model(SMALL, in_channels=24, grid=(8, 8))
+    feats = torch.randn(8, 24, 8, 8)
     actions = torch.randn(8, 10, 3)
     mask = torch.ones(8, 10, dtype=torch.bool)
     progress = torch.randn(8)
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
     first = None
-    for _ in range(300):
+    for _ in range(150):
         loss, parts = model(
             {"features": feats, "actions": actions, "mask": mask, "progress": progress}
         )

@@ -14,9 +14,7 @@ from safetensors.torch import load_file
 
 from microhook.data.dataset import DatasetConfig, EpisodeDataset
 from microhook.data.feature_cache import FeatureCache
-from microhook.demo.collect import collect
 from microhook.devices import autocast, resolve_device, resolve_precision
-from microhook.policy.backbones import cache_dir
 from microhook.policy.configuration_microhook import preset
 from microhook.policy.inference import Policy
 from microhook.train.trainer import backbone_for, train
@@ -39,20 +37,10 @@ LEARNABLE = TINY.replace(
 
 
 @pytest.fixture(scope="module")
-def demos(tmp_path_factory):
-    out = tmp_path_factory.mktemp("demos")
-    collect(out, 3, progress=False)
-    return out
-
-
-@pytest.fixture(scope="module")
-def cache_root(tmp_path_factory):
-    return tmp_path_factory.mktemp("microhook_cache")
-
-
-@pytest.fixture(scope="module")
-def cache(cache_root):
-    return FeatureCache(cache_root / "features")
+def cache():
+    """The session's feature cache (conftest): the features of the session's demos (what
+    ``collect(out, 3)`` makes, as recorded) are computed once for the whole suite."""
+    return FeatureCache()
 
 
 def test_auto_resolves_to_a_device_this_machine_has():
@@ -165,7 +153,7 @@ DDP_CONFIG = TINY.replace(epochs=1)
 
 
 def test_two_ranks_under_torchrun_train_like_one_process_with_two_micro_batches(
-    demos, cache, cache_root, tmp_path
+    demos, cache, tmp_path
 ):
     """gloo on the CPU: every rank shards each step's batch, DDP averages the gradients;
     one process averaging the same two shards (--micro-batches 2) makes the same
@@ -191,10 +179,8 @@ def test_two_ranks_under_torchrun_train_like_one_process_with_two_micro_batches(
         "--val-episodes", "1", "--device", "cpu", "--precision", "fp32",
         *[arg for s in sets for arg in ("--set", s)],
     ]  # fmt: skip
-    # The backbone weights this process converted (their file hash is part of the feature
-    # cache key), so that the ranks read the features cached above.
-    (cache_root / "weights").symlink_to(cache_dir() / "weights")
-    env = {**os.environ, "MICROHOOK_CACHE": str(cache_root), "OMP_NUM_THREADS": "1"}
+    # $MICROHOOK_CACHE is the session's: the ranks read the features cached above.
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
     env["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).parents[1] / "src"), *sys.path])
     done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]

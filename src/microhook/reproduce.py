@@ -38,9 +38,11 @@ from typing import TYPE_CHECKING
 
 from microhook.demo.collect import collect, command_to_camera
 from microhook.demo.expert import ExpertConfig, ScriptedExpert
+from microhook.evaluate.metrics import TABLE_TWO_FRAMES
 from microhook.evaluate.runner import ControllerSpec
 from microhook.evaluate.video import write_video
 from microhook.files import read_json_record, write_json_atomic
+from microhook.overrides import add_override_argument, parse_overrides
 from microhook.policy.configuration_microhook import CNN_BACKBONE, PRESETS, PolicyConfig, preset
 from microhook.sim.config import BUILTIN_SETUPS
 from microhook.sim.env import HookingEnv
@@ -68,6 +70,10 @@ class PipelineOptions:
     val_episodes: int = 5
     rollouts_per_setup: int | None = None
     max_cycles: int | None = None
+    table_two_frames: int = TABLE_TWO_FRAMES
+    """Clear-tip frames each Table II row averages (``--all-methods``)."""
+    policy_overrides: tuple[str, ...] = ()
+    """``--set KEY=VALUE`` changes to every trained method's policy config."""
     stages: tuple[str, ...] = ()
     """Stages to run, in order (empty: all of ``STAGES``)."""
     redo: tuple[str, ...] = ()
@@ -87,18 +93,21 @@ class PipelineOptions:
             ("--epochs", self.epochs, 1),
             ("--rollouts-per-setup", self.rollouts_per_setup, 1),
             ("--max-cycles", self.max_cycles, 1),
+            ("--table-two-frames", self.table_two_frames, 1),
         ):
             if value is not None and value < least:
                 raise ValueError(f"{name} {value}: expected at least {least}")
         for name in (*self.stages, *self.redo):
             if name not in STAGES:
                 raise ValueError(f"stage {name!r}: expected one of {list(STAGES)}")
+        parse_overrides(preset(self.preset), list(self.policy_overrides))  # names the bad one
 
     @classmethod
     def from_namespace(cls, args: argparse.Namespace) -> PipelineOptions:
         """The options of a parsed ``microhook reproduce`` command line."""
         names = {f.name for f in dataclasses.fields(cls)}
         values = {k: v for k, v in vars(args).items() if k in names}
+        values["policy_overrides"] = tuple(getattr(args, "set", None) or ())
         values["stages"] = tuple(values.get("stages") or ())
         values["redo"] = tuple(values.get("redo") or ())
         return cls(**values)
@@ -108,7 +117,12 @@ class PipelineOptions:
         from microhook.evaluate.report import ReportOptions  # matplotlib: only for a report
 
         return ReportOptions(
-            self.preset, self.val_episodes, self.max_cycles, self.all_methods, self.corrections
+            self.preset,
+            self.val_episodes,
+            self.max_cycles,
+            self.all_methods,
+            self.corrections,
+            self.table_two_frames,
         )
 
 
@@ -160,15 +174,17 @@ def trained_methods(options: PipelineOptions) -> list[str]:
     return [*methods(options), "microhookact_cnn"] if options.all_methods else methods(options)
 
 
-def method_config(method: str, preset_name: str) -> PolicyConfig:
-    """The preset with the method. MicroACT-3D takes the preset's CNN backbone, and
-    ``microhookact_cnn`` (MicroHookACT on that CNN) is trained for Table II only."""
+def method_config(method: str, preset_name: str, overrides: tuple[str, ...] = ()) -> PolicyConfig:
+    """The preset with the method, then ``overrides`` (``--set KEY=VALUE``). MicroACT-3D
+    takes the preset's CNN backbone, and ``microhookact_cnn`` (MicroHookACT on that CNN)
+    is trained for Table II only."""
     if method == "microhookact_cnn":
-        return preset(preset_name).replace(method="microhookact", **CNN_BACKBONE[preset_name])
-    config = preset(preset_name).replace(method=method)
+        config = preset(preset_name).replace(method="microhookact", **CNN_BACKBONE[preset_name])
+    else:
+        config = preset(preset_name).replace(method=method)
     if method == "microact3d":
         config = config.replace(**CNN_BACKBONE[preset_name])
-    return config
+    return parse_overrides(config, list(overrides))
 
 
 def _train_job(job: tuple[str, PolicyConfig, Path, int, int, int]) -> dict[str, object]:
@@ -206,7 +222,7 @@ def _stage_train(out: Path, options: PipelineOptions) -> dict[str, object]:
     trained.sort(key=lambda m: slow_first.index(m) if m in slow_first else len(slow_first))
     configs = {}
     for method in trained:
-        config = method_config(method, options.preset)
+        config = method_config(method, options.preset, options.policy_overrides)
         configs[method] = (
             config if options.epochs is None else config.replace(epochs=options.epochs)
         )
@@ -304,7 +320,9 @@ def _correction_round(
         )
         write_json_atomic(record_path, record)
     report = read_json_record(data / f"corrections_seed{first_seed}.json") or {}
-    config = method_config(method, options.preset).replace(epochs=options.correction_epochs)
+    config = method_config(method, options.preset, options.policy_overrides).replace(
+        epochs=options.correction_epochs
+    )
     result = train(
         config,
         data,
@@ -462,6 +480,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     smoke.add_argument("--val-episodes", type=int, default=5, help="held-out episodes")
     smoke.add_argument("--rollouts-per-setup", type=int, help="cap the rollouts of a setup")
     smoke.add_argument("--max-cycles", type=int, help="cap the rollout length (cycles)")
+    smoke.add_argument(
+        "--table-two-frames",
+        type=int,
+        default=TABLE_TWO_FRAMES,
+        help="clear-tip frames each Table II row averages",
+    )
+    add_override_argument(
+        smoke, "change every method's policy config (e.g. input_size=112), after the preset's"
+    )
     parser.add_argument(
         "--stages", nargs="+", choices=list(STAGES), default=list(STAGES), help="stages to run"
     )
@@ -471,6 +498,16 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 def stage_scope(name: str, options: PipelineOptions) -> dict[str, object]:
     """What a stage's outputs depend on; a marker with another scope is not honoured."""
+    scope = _stage_scope(name, options)
+    if options.policy_overrides and name in ("train", "correct", "evaluate", "report"):
+        # Only when given, so that the markers of runs without overrides stay valid.
+        scope["overrides"] = list(options.policy_overrides)
+    if name == "report" and options.table_two_frames != TABLE_TWO_FRAMES:
+        scope["table_two_frames"] = options.table_two_frames
+    return scope
+
+
+def _stage_scope(name: str, options: PipelineOptions) -> dict[str, object]:
     if name == "preview":
         return {"seed": options.seed}
     if name == "collect":

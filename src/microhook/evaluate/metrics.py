@@ -7,6 +7,9 @@ import math
 
 import numpy as np
 
+TABLE_TWO_FRAMES = 50
+"""Clear-tip frames of closed-loop rollouts that each Table II row averages."""
+
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
     """Wilson score interval of a binomial proportion (95 % by default)."""

@@ -29,14 +29,12 @@ from microhook.evaluate.figures import (
     table_two_markdown,
     trajectories_figure,
 )
-from microhook.evaluate.metrics import attention_recall_focality, box_mask
+from microhook.evaluate.metrics import TABLE_TWO_FRAMES, attention_recall_focality, box_mask
 from microhook.evaluate.rollout import RolloutConfig, rollout
 from microhook.evaluate.runner import ControllerSpec, summarise
 from microhook.files import read_json_record, write_json_atomic, write_text_atomic
 from microhook.sim.config import load_setup
 from microhook.sim.optics import depth_of_field_um
-
-TABLE_TWO_FRAMES = 50
 
 
 def attention_metrics(
@@ -48,14 +46,15 @@ def attention_metrics(
     checkpoint: str = "best",
 ) -> dict[str, Any]:
     """Mean recall/focality over ``frames`` clear-tip frames of closed-loop rollouts
-    (at most 40 rollouts of at most ``max_cycles`` cycles) on ``setup`` (Table II: the
-    Standard one; another shows what a domain shift does to the attention)."""
+    (at most 40 rollouts, and no more than ``frames``, of at most ``max_cycles`` cycles)
+    on ``setup`` (Table II: the Standard one; another shows what a domain shift does to
+    the attention)."""
     controller = ControllerSpec("policy", str(run), checkpoint).build()
     half_dof = depth_of_field_um(load_setup(setup).optics) / 2.0
     recalls, focalities = [], []
     seed = first_seed
     config = RolloutConfig(max_cycles=max_cycles)
-    while len(recalls) < frames and seed < first_seed + 40:
+    while len(recalls) < frames and seed < first_seed + min(40, frames):
         result = rollout(controller, setup, seed, config, record_calls=True)
         clear = [i for i, info in enumerate(result.infos) if abs(info["tip_defocus_um"]) < half_dof]
         # Spread the chosen frames over the clear part of the rollout.
@@ -93,19 +92,21 @@ class ReportOptions:
     """The baselines were run too (and Table II is measured)."""
     corrections: int = 0
     """Rounds of expert corrections per method."""
+    table_two_frames: int = TABLE_TWO_FRAMES
+    """Clear-tip frames each Table II row averages."""
 
 
 def _table_two(out: Path, args: ReportOptions) -> dict[str, Any]:
     rows: dict[str, Any] = {}
     vit = out / "runs" / "microhookact"
     rows["DINOv2 ViT-S/14 (frozen; the cpu preset's ViT)"] = {
-        **attention_metrics(vit, max_cycles=args.max_cycles),
+        **attention_metrics(vit, args.table_two_frames, max_cycles=args.max_cycles),
         "paper": PAPER_TABLE_II["DINOv3-ViT (frozen)"],
     }
     cnn = out / "runs" / "microhookact_cnn"
     if cnn.exists():
         rows["EfficientNet-Lite0 (frozen; the cpu preset's CNN)"] = {
-            **attention_metrics(cnn, max_cycles=args.max_cycles),
+            **attention_metrics(cnn, args.table_two_frames, max_cycles=args.max_cycles),
             "paper": PAPER_TABLE_II["ResNet-18 (frozen)"],
         }
     for name in ("ResNet-18 (learnable)", "DINOv3-ViT (learnable)"):
