@@ -14,7 +14,7 @@ from pathlib import Path
 import microhook
 
 CHAIN = ["sim", "data", "demo", "policy", "train", "evaluate"]
-SHARED = {"files", "overrides", "control", "devices"}
+SHARED = {"files", "overrides", "control", "devices", "workers"}
 """Top-level modules every room may use; they import no room."""
 ENTRY = {"cli", "reproduce", "bench", "__init__"}
 """Top-level entry points: they may import anything and nothing imports them."""

@@ -47,6 +47,7 @@ from microhook.policy.configuration_microhook import CNN_BACKBONE, PRESETS, Poli
 from microhook.sim.config import BUILTIN_SETUPS
 from microhook.sim.env import HookingEnv
 from microhook.sim.show import contact_sheet
+from microhook.workers import pool as worker_pool
 
 if TYPE_CHECKING:
     from microhook.evaluate.report import ReportOptions
@@ -211,8 +212,6 @@ def _stage_train(out: Path, options: PipelineOptions) -> dict[str, object]:
     """Train every method; with several, every config's frozen features are cached first
     (shared entries are computed once), then the trainings run side by side, one
     single-threaded process per core (a small model does not scale to two threads)."""
-    import multiprocessing as mp
-
     from microhook.train.trainer import prepare_features
 
     trained = trained_methods(options)
@@ -242,7 +241,7 @@ def _stage_train(out: Path, options: PipelineOptions) -> dict[str, object]:
         (m, c, out, options.val_episodes, max(1, cpus // workers), i % workers)
         for i, (m, c) in enumerate(configs.items())
     ]
-    with mp.get_context("spawn").Pool(workers) as pool:
+    with worker_pool(workers) as pool:
         results = pool.map(_train_job, jobs, chunksize=1)
     summary: dict[str, object] = dict(zip(configs, results, strict=True))
     summary["prepare_feature_seconds"] = feature_seconds

@@ -27,7 +27,6 @@ demonstrations) and training on the directory aggregates both.
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 import time
 from collections.abc import Callable
@@ -45,6 +44,7 @@ from microhook.demo.expert import FINE, THREADING, ExpertConfig, ScriptedExpert
 from microhook.files import write_json_atomic
 from microhook.sim.contact import SUCCESS
 from microhook.sim.env import HookingEnv
+from microhook.workers import pool as worker_pool
 
 CORRECTION_SEED_BASE = 50_000
 """First scene seed of correction rollouts: above the demonstrations' (0 up) and below
@@ -252,9 +252,8 @@ def collect_corrections(
     index = len(list(out.glob("correction_*.h5")))
     seeds = list(range(first_seed, first_seed + rollouts))
     workers = max(1, min(workers or os.cpu_count() or 1, len(seeds)))
-    context = mp.get_context("spawn")
     args = (load_policy, str(run), checkpoint, setup, needle, asdict(config))
-    with context.Pool(workers, initializer=_init_worker, initargs=args) as pool:
+    with worker_pool(workers, _init_worker, args) as pool:
         bar = tqdm(
             pool.imap(_run_seed, seeds),
             total=len(seeds),

@@ -2,8 +2,8 @@
 against batched, measured in the same run on the same rollouts.
 
 Each round runs the whole ``evaluate`` of the same jobs twice, unbatched
-(``batch_size=1``) then batched, so worker start-up (spawning, importing torch, loading
-the policy) is inside both timings, as it is for a user. The medians over rounds are
+(``batch_size=1``) then batched, so worker start-up (forking, loading the policy) is
+inside both timings, as it is for a user. The medians over rounds are
 reported with the outcomes of both paths, which must agree.
 
 Each path is also run once in this process on one torch thread with its policy calls

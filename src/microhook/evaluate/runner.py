@@ -19,7 +19,6 @@ at a time. With a Ray address the same rollouts run as tasks on that cluster
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -33,6 +32,8 @@ from microhook.control import Controller
 from microhook.evaluate.metrics import wilson_interval
 from microhook.evaluate.rollout import RolloutConfig, RolloutResult, rollout, rollout_batch
 from microhook.sim.config import BUILTIN_SETUPS
+from microhook.workers import context as workers_context
+from microhook.workers import pool as worker_pool
 
 if TYPE_CHECKING:
     from microhook.demo.expert import ExpertConfig
@@ -297,14 +298,14 @@ def evaluate(
         Path(video_dir).mkdir(parents=True, exist_ok=True)
     cores = usable_cores()
     workers = max(1, min(workers or cores, len(jobs)))
-    context = mp.get_context("spawn")
-    claimed, done = context.Value("q", 0), context.Value("q", 0)
+    shared = workers_context()
+    claimed, done = shared.Value("q", 0), shared.Value("q", 0)
     video = None if video_dir is None else str(video_dir)
     share, threads = -(-len(jobs) // workers), max(1, cores // workers)
     initargs = (spec, config, video, batch_size, share, threads, jobs, claimed, done)
     results: list[dict[str, Any]] = [{} for _ in jobs]
     with (
-        context.Pool(workers, initializer=_init_worker, initargs=initargs) as pool,
+        worker_pool(workers, _init_worker, initargs) as pool,
         tqdm(
             total=len(jobs),
             desc=f"rollouts {spec.run or spec.kind}",

@@ -27,7 +27,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
-import multiprocessing as mp
 import os
 import time
 from dataclasses import dataclass
@@ -52,6 +51,8 @@ from microhook.policy.backbones.base import file_sha256
 from microhook.policy.configuration_microhook import PolicyConfig
 from microhook.policy.modeling_microhook import build_model
 from microhook.train import distributed
+from microhook.workers import context as workers_context
+from microhook.workers import pool as worker_pool
 
 BACKBONE_WEIGHTS = "backbone.safetensors"
 """A learnable backbone's trained weights, beside model.safetensors in a checkpoint."""
@@ -149,9 +150,8 @@ def cached_features(
     total = sum(len(f) for f, _ in missing)
     with tqdm(total=total, unit="frame", desc="features", disable=not progress) as bar:
         if workers > 1 and backbone.mean_px.device.type == "cpu":
-            context = mp.get_context("spawn")
-            done = context.Value("q", 0)
-            with context.Pool(workers, _init_feature_worker, (config, cache, done)) as pool:
+            done = workers_context().Value("q", 0)
+            with worker_pool(workers, _init_feature_worker, (config, cache, done)) as pool:
                 result = pool.map_async(_compute_source, missing, chunksize=1)
                 while not result.ready():
                     result.wait(1.0)
