@@ -4,7 +4,8 @@ Most of the suite's time goes to real work that several tests repeat on the same
 collecting expert demonstrations and computing frozen-backbone features of their frames.
 Both are deterministic and the feature cache is content-addressed (backbone, frame hash,
 augmentation), so a session computes them once and every later test reads the same
-bytes it would have computed.
+bytes it would have computed. Under ``pytest -n`` (pytest-xdist, the default in
+pyproject.toml) the workers share both.
 """
 
 from __future__ import annotations
@@ -42,6 +43,20 @@ def demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
     by every test that asks for it: a test that changes episodes copies them first."""
     from microhook.demo.collect import collect
 
-    out = tmp_path_factory.mktemp("demos")
-    collect(out, 3, setup="standard", needle="demo", progress=False)
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        out = tmp_path_factory.mktemp("demos")
+        collect(out, 3, setup="standard", needle="demo", progress=False)
+        return out
+    # One set for all the workers of a `pytest -n` run: the first collects, the rest wait.
+    from filelock import FileLock
+
+    shared = tmp_path_factory.getbasetemp().parent
+    out = shared / "demos"
+    with FileLock(shared / "demos.lock"):
+        if not out.exists():
+            partial = shared / "demos.partial"
+            collect(partial, 3, setup="standard", needle="demo", progress=False)
+            partial.rename(out)
     return out
+
+

@@ -116,6 +116,7 @@ def test_reproduce_all_methods_trains_side_by_side(tmp_path, demos):
     assert causes.startswith("- microhookact: ") and "{" not in causes
 
 
+@pytest.mark.slow
 def test_stage_markers_record_their_scope(tmp_path, capsys):
     """A stage finished for one scope is not taken as done for another, and rerunning
     collect keeps the demonstrations it already has."""

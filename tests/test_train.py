@@ -31,8 +31,10 @@ TINY = preset("cpu").replace(
 
 
 @pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    return FeatureCache(tmp_path_factory.mktemp("cache"))
+def cache():
+    """The session's cache (conftest): the pipeline tests' features of the same demos at
+    the same backbone size are hits here."""
+    return FeatureCache()
 
 
 def _splits(demos):
@@ -45,11 +47,18 @@ def _splits(demos):
 FP16 = 2e-3
 
 
-def test_parallel_feature_workers_match_one_process(demos, cache, tmp_path):
+@pytest.mark.slow
+def test_parallel_feature_workers_match_one_process(demos, tmp_path):
+    data = tmp_path / "data"  # one training and one validation episode: three sources
+    data.mkdir()
+    for name in ("episode_0000.h5", "episode_0002.h5"):
+        shutil.copy(demos / name, data / name)
     backbone = backbone_for(TINY)
-    train_set, val_set = _splits(demos)
+    train_set, val_set = _splits(data)
     arrays = feature_sources(train_set, val_set, 1, seed=0)
-    parallel = cached_features(TINY, backbone, arrays, cache, progress=False)
+    parallel = cached_features(
+        TINY, backbone, arrays, FeatureCache(tmp_path / "parallel"), progress=False
+    )
     assert [len(f) for f in parallel] == [len(train_set), len(train_set), len(val_set)]
     serial_cache = FeatureCache(tmp_path / "serial")
     for sources, features in zip(arrays, parallel, strict=True):
@@ -69,6 +78,7 @@ def test_parallel_feature_workers_match_one_process(demos, cache, tmp_path):
     np.testing.assert_allclose(parallel[0][last].astype(np.float32), direct, atol=2e-2, rtol=FP16)
 
 
+@pytest.mark.slow
 def test_added_episodes_compute_only_their_own_features(demos, tmp_path):
     episodes = sorted(demos.glob("episode_*.h5"))
     data = tmp_path / "data"

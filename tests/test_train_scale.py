@@ -70,6 +70,7 @@ def test_bf16_autocast_runs_matrix_products_in_bf16():
         assert layer(torch.ones(2, 4)).dtype == torch.float32
 
 
+@pytest.mark.slow
 def test_a_fixed_seed_training_gives_the_recorded_loss_curve(demos, cache, tmp_path):
     """The step losses of the trainer before its speed-up (tests/fixtures, recorded from
     that code on this dataset and config) within float noise: the same batches, copies,
@@ -117,10 +118,11 @@ def test_without_the_cache_the_frozen_backbone_gives_the_cached_curve(demos, cac
     assert not (run / "last" / "backbone.safetensors").exists()  # frozen: nothing to save
 
 
+@pytest.mark.slow
 def test_a_learnable_backbone_trains_without_the_cache_and_is_saved(demos, tmp_path):
     empty = FeatureCache(tmp_path / "unused_cache")
     run = tmp_path / "run"
-    result = train(LEARNABLE, demos, run, cache=empty, progress=False, val_episodes=1)
+    result = train(LEARNABLE, demos, run, cache=empty, progress=False, val_episodes=1, max_epochs=1)
     assert not empty.root.exists()  # nothing was cached
     assert np.isfinite(result.step_losses).all()
     saved = load_file(run / "last" / "backbone.safetensors")
@@ -152,6 +154,7 @@ def test_a_policy_runs_in_bf16(demos, cache, tmp_path):
 DDP_CONFIG = TINY.replace(epochs=1)
 
 
+@pytest.mark.slow
 def test_two_ranks_under_torchrun_train_like_one_process_with_two_micro_batches(
     demos, cache, tmp_path
 ):

@@ -6,8 +6,9 @@ feature cache) -> ``policy`` (backbones, MicroHookACT, baselines) -> ``train`` -
 ``evaluate`` (closed-loop rollouts, metrics, report); ``robot`` drives a real rig.
 Imports go the other way, each room importing only those below it: sim, data, demo,
 policy, train, evaluate, with robot above policy (demonstrations are written in data's
-episode format); ``files``, ``overrides`` and ``control`` (the closed-loop controller
-interface) serve them all (``tests/test_architecture.py``).
+episode format); ``files``, ``overrides``, ``devices``, ``workers`` (process pools) and
+``control`` (the closed-loop controller interface) serve them all
+(``tests/test_architecture.py``).
 Importing the package registers the Gymnasium environment ``microhook/Hooking-v0``.
 """
 
