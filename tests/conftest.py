@@ -58,5 +58,3 @@ def demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
             collect(partial, 3, setup="standard", needle="demo", progress=False)
             partial.rename(out)
     return out
-
-
