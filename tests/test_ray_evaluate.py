@@ -127,20 +127,13 @@ def test_evaluate_cli_refuses_workers_with_ray(tmp_path, capsys):
 
 
 def test_reproduce_evaluates_every_method_at_once_on_ray(cluster, run, tmp_path):
-    from argparse import Namespace
-
     from microhook.evaluate.runner import protocol_jobs
-    from microhook.reproduce import _stage_evaluate
+    from microhook.reproduce import PipelineOptions, _stage_evaluate
 
     out = tmp_path / "out"
     shutil.copytree(run, out / "runs" / "microhookact")
-    args = Namespace(
-        all_methods=False,
-        extended=False,
-        corrections=0,
-        rollouts_per_setup=1,
-        max_cycles=6,
-        ray=cluster.address_info["gcs_address"],
+    args = PipelineOptions(
+        out=out, rollouts_per_setup=1, max_cycles=6, ray=cluster.address_info["gcs_address"]
     )
     summary = _stage_evaluate(out, args)
     assert set(summary["seconds"]) == {"microhookact/paper", "expert/paper"}
