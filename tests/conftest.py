@@ -17,20 +17,23 @@ from pathlib import Path
 import pytest
 
 
+def _run_directory(factory: pytest.TempPathFactory) -> Path:
+    """This run's directory: the session's own, or under ``pytest -n`` (pytest-xdist) the
+    one above the workers' own, which they all share."""
+    basetemp = factory.getbasetemp()
+    return basetemp.parent if os.environ.get("PYTEST_XDIST_WORKER") else basetemp
+
+
 @pytest.fixture(scope="session", autouse=True)
 def microhook_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     """``$MICROHOOK_CACHE`` for every test: converted backbone weights and cached
     features land in one session directory, never in the user's ``~/.cache``, and a
     feature computed by one test is a cache hit for the next. Tests about computing
-    into an empty cache make their own ``FeatureCache(tmp_path)``."""
-    if os.environ.get("PYTEST_XDIST_WORKER"):
-        # The workers of one `pytest -n` run share the directory above their own basetemp:
-        # the cache is content-addressed and written atomically, so a feature one worker
-        # computed is a hit for the other, and two writing the same entry keep one copy.
-        root = tmp_path_factory.getbasetemp().parent / "microhook_cache"
-        root.mkdir(exist_ok=True)
-    else:
-        root = tmp_path_factory.mktemp("microhook_cache")
+    into an empty cache make their own ``FeatureCache(tmp_path)``. The cache is
+    content-addressed and written atomically, so pytest-xdist workers share it: a feature
+    one computed is a hit for the other, and two writing the same entry keep one copy."""
+    root = _run_directory(tmp_path_factory) / "microhook_cache"
+    root.mkdir(exist_ok=True)
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv("MICROHOOK_CACHE", str(root))
         yield root
@@ -41,16 +44,12 @@ def demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Three successful expert takes on ``standard`` with the demo needle, exactly what
     ``microhook reproduce --episodes 3`` collects (``collection.json`` included). Shared
     by every test that asks for it: a test that changes episodes copies them first."""
-    from microhook.demo.collect import collect
-
-    if not os.environ.get("PYTEST_XDIST_WORKER"):
-        out = tmp_path_factory.mktemp("demos")
-        collect(out, 3, setup="standard", needle="demo", progress=False)
-        return out
-    # One set for all the workers of a `pytest -n` run: the first collects, the rest wait.
     from filelock import FileLock
 
-    shared = tmp_path_factory.getbasetemp().parent
+    from microhook.demo.collect import collect
+
+    # One set for all the workers of a `pytest -n` run: the first collects, the rest wait.
+    shared = _run_directory(tmp_path_factory)
     out = shared / "demos"
     with FileLock(shared / "demos.lock"):
         if not out.exists():

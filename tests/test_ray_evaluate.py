@@ -65,8 +65,8 @@ def test_a_sweep_on_ray_gives_the_local_rollouts(cluster, run, tmp_path, kind):
     else:
         spec = ControllerSpec("expert")
     # What each local worker process runs, here in this process.
-    controller, config, batch_size = make_controller(spec, CONFIG, 2)
-    local = run_rollouts(controller, JOBS, config, batch_size, None)
+    controller, batch_size = make_controller(spec, 2)
+    local = run_rollouts(controller, JOBS, CONFIG, batch_size, None)
     seen = []
     sweep = {"a": (spec, JOBS), "b": (spec, JOBS[::-1])}
     if kind == "policy":
@@ -142,10 +142,8 @@ def test_reproduce_evaluates_every_method_at_once_on_ray(cluster, run, tmp_path)
         assert (out / "results" / f"{name}_paper.source.json").is_file()
     # The expert's saved rows are the local worker's.
     jobs = protocol_jobs("paper", 1)
-    controller, config, _ = make_controller(
-        ControllerSpec("expert"), RolloutConfig(max_cycles=6), None
-    )
-    local = run_rollouts(controller, jobs, config, 1, None)
+    controller, _ = make_controller(ControllerSpec("expert"), None)
+    local = run_rollouts(controller, jobs, RolloutConfig(max_cycles=6), 1, None)
     assert json.loads((out / "results" / "expert_paper.json").read_text()) == local
     # A second run reuses what is saved: nothing is evaluated again.
     assert _stage_evaluate(out, args)["seconds"] == {}

@@ -323,7 +323,7 @@ def test_the_cli_resumes_a_run_with_its_own_config(demos, tmp_path, capsys):
 
     run = tmp_path / "run"
     tiny = ["dim=32", "feedforward=64", "epochs=1", "batch_size=16", "crop_centre=peak"]
-    tiny.append("input_size=112")  # the ViT at a quarter of its cost (as TINY)
+    tiny += ["input_size=112"]  # the ViT at a quarter of its cost, as TINY
     common = ["train", "--data", str(demos), "--out", str(run), "--val-episodes", "1"]
     assert main([*common, *[a for pair in tiny for a in ("--set", pair)]]) == 0
     # Only the change is given: the run's crop centre and sizes come from its config.json.

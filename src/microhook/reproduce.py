@@ -108,7 +108,7 @@ class PipelineOptions:
         """The options of a parsed ``microhook reproduce`` command line."""
         names = {f.name for f in dataclasses.fields(cls)}
         values = {k: v for k, v in vars(args).items() if k in names}
-        values["policy_overrides"] = tuple(getattr(args, "set", None) or ())
+        values["policy_overrides"] = tuple(args.set)
         values["stages"] = tuple(values.get("stages") or ())
         values["redo"] = tuple(values.get("redo") or ())
         return cls(**values)

@@ -184,7 +184,7 @@ def _split(
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        controller, config, _ = make_controller(spec, config, batch)
+        controller, _ = make_controller(spec, batch)
         timed = _TimedPolicy(controller)
         start = time.perf_counter()
         rows = run_rollouts(timed, jobs, config, batch, None)

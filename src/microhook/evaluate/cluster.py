@@ -131,7 +131,7 @@ def _run_chunk(
 
     torch.set_num_threads(TASK_CPUS)
     if run is None:
-        controller, config, batch_size = make_controller(spec, config, 1)
+        controller, batch_size = make_controller(spec, 1)
     else:
         controller, batch_size = _policy(spec, *run), len(jobs)
     with tempfile.TemporaryDirectory(prefix="microhook-videos-") as tmp:

@@ -118,16 +118,13 @@ def default_batch_size(device: str) -> int:
     return BATCH_SIZES[kind]
 
 
-def make_controller(
-    spec: ControllerSpec, config: RolloutConfig, batch_size: int | None, run: str | None = None
-) -> tuple[Controller, RolloutConfig, int]:
-    """The controller of ``spec`` (a policy loaded from ``run``, default ``spec.run``),
-    with the rollout config and batch size it runs under: the expert runs one rollout at
-    a time; a policy's default batch follows its device."""
-    controller = spec.build(run)
+def make_controller(spec: ControllerSpec, batch_size: int | None) -> tuple[Controller, int]:
+    """The controller of ``spec`` with the batch size it runs under: the expert runs one
+    rollout at a time; a policy's default batch follows its device."""
+    controller = spec.build()
     if spec.kind == "expert":
-        return controller, config, 1  # nothing to batch: the expert answers each alone
-    return controller, config, batch_size or default_batch_size(str(controller.device))
+        return controller, 1  # nothing to batch: the expert answers each alone
+    return controller, batch_size or default_batch_size(str(controller.device))
 
 
 def rollout_row(result: RolloutResult, video_dir: str | None) -> dict[str, Any]:
@@ -207,7 +204,7 @@ def _init_worker(
     import torch
 
     torch.set_num_threads(threads)
-    controller, config, batch_size = make_controller(spec, config, batch_size)
+    controller, batch_size = make_controller(spec, batch_size)
     _WORKER.update(
         controller=controller,
         config=config,
