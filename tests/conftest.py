@@ -16,6 +16,11 @@ from pathlib import Path
 
 import pytest
 
+# Two pytest-xdist workers share two cores, and torch's OpenMP threads spin while they
+# wait for work, taking the core from the other worker. Passive waiting measured 454 s
+# and 871 busy core-seconds for the suite, against 482 s and 949 spinning (README).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 
 def _run_directory(factory: pytest.TempPathFactory) -> Path:
     """This run's directory: the session's own, or under ``pytest -n`` (pytest-xdist) the

@@ -10,9 +10,11 @@ import pytest
 
 from microhook.cli import main
 
-# The preset's ViT on a 112 px input (8x8 tokens, a quarter of the preset's cost): these
-# tests are about the pipeline, not the backbone (tests/test_backbones.py).
-SMALL_BACKBONE = ("--set", "input_size=112")
+# The preset's ViT on a 112 px input (8x8 tokens, a quarter of the preset's cost) and a
+# narrow transformer: these tests are about the pipeline, not the backbone
+# (tests/test_backbones.py) or the policy's size (tests/test_train_scale.py).
+SMALL_POLICY = ("--set", "input_size=112", "--set", "dim=64", "--set", "feedforward=128",
+                "--set", "heads=4")  # fmt: skip
 
 
 @pytest.mark.slow
@@ -33,7 +35,7 @@ def test_reproduce_tiny_end_to_end(tmp_path, demos):
         "1",
         "--max-cycles",
         "12",
-        *SMALL_BACKBONE,
+        *SMALL_POLICY,
         "--stages",
         "collect",
         "train",
@@ -81,7 +83,7 @@ def test_reproduce_tiny_end_to_end(tmp_path, demos):
     corrections = tmp_path / "corrections"
     run = str(out / "runs" / "microhookact")
     argv = ["correct", run, "--out", str(corrections), "--rollouts", "2", "--workers", "1"]
-    assert main([*argv, "--max-cycles", "40", "--set", "misaligned_um=9.5"]) == 0
+    assert main([*argv, "--max-cycles", "12", "--set", "misaligned_um=9.5"]) == 0
     report = json.loads((corrections / "corrections_seed50000.json").read_text())
     assert [r["seed"] for r in report["rollout_rows"]] == [50_000, 50_001]
     assert report["intervention"]["misaligned_um"] == 9.5
@@ -96,7 +98,7 @@ def test_reproduce_all_methods_trains_side_by_side(tmp_path, demos):
     shutil.copytree(demos, out / "demos")
     args = ["reproduce", "--out", str(out), "--all-methods", "--episodes", "3", "--epochs", "1",
             "--val-episodes", "1", "--rollouts-per-setup", "1", "--max-cycles", "8",
-            "--table-two-frames", "5", *SMALL_BACKBONE,
+            "--table-two-frames", "5", *SMALL_POLICY,
             "--stages", "collect", "train", "evaluate", "report"]  # fmt: skip
     assert main(args) == 0
     trained = json.loads((out / "stages" / "train.done").read_text())
@@ -180,15 +182,17 @@ def test_train_scope_grows_with_all_methods():
 @pytest.mark.slow
 def test_reproduce_with_corrections_evaluates_the_last_round(tmp_path, demos):
     """--corrections 2: each round corrects the previous round's policy, adds the takes
-    to the previous round's data and fine-tunes from it; the last round is evaluated."""
+    to the previous round's data and fine-tunes from it; the last round is evaluated.
+    A policy trained this little is not taken over within 12 cycles (it was not within
+    40 either): this test is about the rounds, tests/test_corrections.py about take-overs."""
     from microhook.policy.backbones.base import file_sha256
 
     out = tmp_path / "out"
     shutil.copytree(demos, out / "demos")
     args = ["reproduce", "--out", str(out), "--episodes", "3", "--epochs", "1",
-            "--val-episodes", "1", "--rollouts-per-setup", "1", "--max-cycles", "40",
+            "--val-episodes", "1", "--rollouts-per-setup", "1", "--max-cycles", "12",
             "--corrections", "2", "--correction-rollouts", "2",
-            "--correction-epochs", "1", *SMALL_BACKBONE]  # fmt: skip
+            "--correction-epochs", "1", *SMALL_POLICY]  # fmt: skip
     stages = ["--stages", "collect", "train", "correct", "evaluate", "report"]
     assert main([*args, *stages]) == 0
     rounds = [out / "data" / f"microhookact_round{r}" for r in (1, 2)]

@@ -100,17 +100,18 @@ def test_a_policy_run_must_have_its_files(tmp_path, run):
 
 
 def test_evaluate_cli_on_a_running_cluster_writes_the_local_rollouts(cluster, tmp_path):
+    from microhook.cli import main
+
+    out = {where: tmp_path / where for where in ("local", "ray")}
+    common = ["evaluate", "expert", "--per-setup", "1", "--max-cycles", "8", "--video"]
+    assert main([*common, "--workers", "2", "--out", str(out["local"])]) == 0
     # A separate process connects to the cluster by its address, as a user would.
-    address = cluster.address_info["gcs_address"]
-    out = {}
-    for where, extra in (("local", ["--workers", "2"]), ("ray", ["--ray", address])):
-        out[where] = tmp_path / where
-        subprocess.run(
-            [sys.executable, "-m", "microhook.cli", "evaluate", "expert", "--per-setup", "1",
-             "--max-cycles", "8", "--video", "--out", str(out[where]), *extra],
-            check=True,
-            capture_output=True,
-        )  # fmt: skip
+    subprocess.run(
+        [sys.executable, "-m", "microhook.cli", *common, "--out", str(out["ray"]),
+         "--ray", cluster.address_info["gcs_address"]],
+        check=True,
+        capture_output=True,
+    )  # fmt: skip
     local, on_ray = (json.loads((out[w] / "rollouts.json").read_text()) for w in ("local", "ray"))
     assert on_ray == local and len(local) == 5
     for row in on_ray:
