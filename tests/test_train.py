@@ -45,6 +45,9 @@ def _splits(demos):
 # The cache stores float16 (steps of up to 2^-10 of the value): a feature near 65 computed
 # in another batch rounded 0.026 away from the float32 one, over the absolute tolerance.
 FP16 = 2e-3
+# The tests of computing features into an empty cache run the ViT at 56 px (4x4 tokens):
+# they are about which features are computed where, not about their size.
+FEATURES_ONLY = TINY.replace(input_size=56)
 
 
 @pytest.mark.slow
@@ -53,11 +56,11 @@ def test_parallel_feature_workers_match_one_process(demos, tmp_path):
     data.mkdir()
     for name in ("episode_0000.h5", "episode_0002.h5"):
         shutil.copy(demos / name, data / name)
-    backbone = backbone_for(TINY)
+    backbone = backbone_for(FEATURES_ONLY)
     train_set, val_set = _splits(data)
     arrays = feature_sources(train_set, val_set, 1, seed=0)
     parallel = cached_features(
-        TINY, backbone, arrays, FeatureCache(tmp_path / "parallel"), progress=False
+        FEATURES_ONLY, backbone, arrays, FeatureCache(tmp_path / "parallel"), progress=False
     )
     assert [len(f) for f in parallel] == [len(train_set), len(train_set), len(val_set)]
     serial_cache = FeatureCache(tmp_path / "serial")
@@ -86,12 +89,14 @@ def test_added_episodes_compute_only_their_own_features(demos, tmp_path):
     for path in (episodes[0], episodes[-1]):  # the last one is the validation episode
         shutil.copy(path, data / path.name)
     cache = FeatureCache(tmp_path / "cache")
-    backbone = backbone_for(TINY)
-    before = cached_features(TINY, backbone, feature_sources(*_splits(data), 1, 0), cache, False)
+    backbone = backbone_for(FEATURES_ONLY)
+    sources = feature_sources(*_splits(data), 1, 0)
+    before = cached_features(FEATURES_ONLY, backbone, sources, cache, False)
     entries = set(cache.root.iterdir())
     assert len(entries) == 3  # clean and augmented training episode, validation episode
     shutil.copy(episodes[1], data / episodes[1].name)
-    after = cached_features(TINY, backbone, feature_sources(*_splits(data), 1, 0), cache, False)
+    sources = feature_sources(*_splits(data), 1, 0)
+    after = cached_features(FEATURES_ONLY, backbone, sources, cache, False)
     assert len(set(cache.root.iterdir()) - entries) == 2  # only the new episode's two
     first = len(before[0])
     np.testing.assert_array_equal(after[0][np.arange(first)], before[0][np.arange(first)])
