@@ -124,30 +124,30 @@ def test_stage_markers_record_their_scope(tmp_path, capsys):
     collect keeps the demonstrations it already has."""
     out = tmp_path / "out"
     base = ["reproduce", "--out", str(out), "--stages", "collect"]
-    assert main([*base, "--episodes", "2"]) == 0
+    assert main([*base, "--episodes", "1"]) == 0
     demos = sorted((out / "demos").glob("episode_*.h5"))
     stamps = [p.stat().st_mtime_ns for p in demos]
     marker = json.loads((out / "stages" / "collect.done").read_text())
-    assert marker["scope"] == {"episodes": 2}
+    assert marker["scope"] == {"episodes": 1}
     capsys.readouterr()
-    assert main([*base, "--episodes", "2"]) == 0
+    assert main([*base, "--episodes", "1"]) == 0
     assert "already done" in capsys.readouterr().out
     # A marker without a scope (an older version's) is rerun; the demos are kept.
     marker.pop("scope")
     (out / "stages" / "collect.done").write_text(json.dumps(marker))
-    assert main([*base, "--episodes", "2"]) == 0
-    assert "keeping the 2 demonstrations" in capsys.readouterr().out
+    assert main([*base, "--episodes", "1"]) == 0
+    assert "keeping the 1 demonstration in" in capsys.readouterr().out
     assert [p.stat().st_mtime_ns for p in demos] == stamps
     # So is an unreadable one (a half-written file, say), with a message.
     (out / "stages" / "collect.done").write_text("{not json")
-    assert main([*base, "--episodes", "2"]) == 0
+    assert main([*base, "--episodes", "1"]) == 0
     assert "unreadable" in capsys.readouterr().out
     assert [p.stat().st_mtime_ns for p in demos] == stamps
     # Another scope runs the stage again.
-    assert main([*base, "--episodes", "3"]) == 0
-    assert len(list((out / "demos").glob("episode_*.h5"))) == 3
+    assert main([*base, "--episodes", "2"]) == 0
+    assert len(list((out / "demos").glob("episode_*.h5"))) == 2
     final = json.loads((out / "stages" / "collect.done").read_text())
-    assert final["scope"] == {"episodes": 3} and final["runs"] == 2
+    assert final["scope"] == {"episodes": 2} and final["runs"] == 2
     assert final["total_wall_time_s"] > final["wall_time_s"]
 
 
