@@ -18,7 +18,7 @@ import pytest
 
 # Two pytest-xdist workers share two cores, and torch's OpenMP threads spin while they
 # wait for work, taking the core from the other worker. Passive waiting measured 454 s
-# and 871 busy core-seconds for the suite, against 482 s and 949 spinning (README).
+# and 871 busy core-seconds for the suite, against 482 s and 949 spinning (docs/research.md).
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 

@@ -158,8 +158,8 @@ def _stage_collect(out: Path, options: PipelineOptions) -> dict[str, object]:
     if report is not None:
         files = report.get("files") or []
         if len(files) == options.episodes and all((demos / name).exists() for name in files):
-            kept = f"{options.episodes} demonstration" + ("s" * (options.episodes != 1))
-            print(f"[collect] keeping the {kept} in {demos}")
+            noun = "demonstration" if options.episodes == 1 else "demonstrations"
+            print(f"[collect] keeping the {options.episodes} {noun} in {demos}")
             return report
     return collect(demos, options.episodes, setup="standard", needle="demo").as_dict()
 
