@@ -24,7 +24,7 @@ class BlindToContact(Controller):
     def __init__(self, env: HookingEnv, seed: int) -> None:
         super().__init__(executed_steps=1)
         self.env, self.seed = env, seed
-        self.config = replace(ExpertConfig(), deflection_cue_um=np.inf)
+        self.config = replace(ExpertConfig(), contact_cue_px=np.inf)
 
     def start(self, rollout: int) -> None:
         env = self.env

@@ -105,13 +105,14 @@ def test_the_aim_point_is_drawn_per_take_within_its_spread():
     env = HookingEnv("standard", needle="demo")
     _, info = env.reset(seed=3)
     config = _perfect_eyes(aim_offset_um=-6.0, aim_spread_um=4.0)
-    centred = ScriptedExpert(_perfect_eyes(), env.R_CR, env.setup.optics, 0)
     aims = []
     for seed in range(40):
+        centred = ScriptedExpert(_perfect_eyes(), env.R_CR, env.setup.optics, 0)
         expert = ScriptedExpert(config, env.R_CR, env.setup.optics, seed)
         aims.append(expert.aim_v_um)
         # The operator steers the tip to the aim point: the error it sees moves along v only.
-        shift = expert._perceive(info)["error_xy"] - centred._perceive(info)["error_xy"]
+        expert.act(info), centred.act(info)
+        shift = expert.last_seen["error_xy"] - centred.last_seen["error_xy"]
         np.testing.assert_allclose(shift, [0.0, expert.aim_v_um], atol=1e-9)
     assert min(aims) >= -10.0 and max(aims) <= -2.0
     assert np.std(aims) > 1.0

@@ -6,6 +6,7 @@ import pytest
 
 from microhook.demo.expert import ExpertConfig, ScriptedExpert
 from microhook.demo.operator import OperatorCell, bench_contact, grid_table, play_cell
+from microhook.sim.config import contact_fields
 from microhook.sim.env import HookingEnv
 
 
@@ -33,7 +34,7 @@ def test_the_bench_grid_and_its_table():
         takes="1", headline_takes="2", cues="2", delays="0,2", workers="1", fme=json.dumps({})
     )
     assert [c["takes"] for c in grid["cells"]] == [1, 2]
-    assert grid["fme"] == {"contact_model": "thresholds"}
+    assert grid["fme"] == contact_fields("calibrated")
     lines = grid["table"].splitlines()
     assert lines[0] == "| cue (px) | 0 cycles | 2 cycles |"
     assert lines[2].startswith("| 2 | ")

@@ -13,7 +13,8 @@ from microhook.sim.loop_mechanics import LoopMechanics
 
 
 def thread_vertically(offset_xy, setup="standard", seed=1, needle=None, step=4.0):
-    """Start 100 um above the loop at a horizontal offset and move straight down R's Z."""
+    """Start 100 um above the loop at a horizontal offset and move straight down R's Z
+    (``setup``: a name or a SetupConfig)."""
     env = gymnasium.make(
         "microhook/Hooking-v0", setup=setup, needle=needle, action_frame="R", noise=False
     )
@@ -48,15 +49,54 @@ def test_through_the_centre_succeeds(needle, seed):
     assert not rim
 
 
+DIRECTIONS = [0.0, 90.0, 180.0, 270.0, 45.0]
+
+
+def _offset(distance: float, direction_deg: float) -> tuple[float, float]:
+    angle = np.radians(direction_deg)
+    return distance * np.cos(angle), distance * np.sin(angle)
+
+
 @pytest.mark.parametrize("needle", ["demo", "eval"])
-@pytest.mark.parametrize("direction", [0.0, 90.0, 180.0, 270.0, 45.0])
-def test_twenty_micrometres_off_meets_the_rim_and_fails(needle, direction):
-    angle = np.radians(direction)
-    outcome, rim, reward = thread_vertically(
-        (20.0 * np.cos(angle), 20.0 * np.sin(angle)), needle=needle
-    )
+@pytest.mark.parametrize("direction", DIRECTIONS)
+def test_on_the_strict_contact_twenty_micrometres_off_meets_the_rim_and_fails(needle, direction):
+    strict = load_setup("standard", contact="strict")
+    outcome, rim, reward = thread_vertically(_offset(20.0, direction), strict, needle=needle)
     assert rim
     assert outcome == FME_BENT and reward == 0.0
+
+
+# The calibrated default (contact_tolerance 1.75): the rim slides below a push of
+# 1.75 x 6.5 = 11.4 um, sticks above it and bends the FME at 1.75 x 25 = 43.75 um of drag.
+# The stepped tip's radius is 14 um (demonstration) or 13 um (evaluation), the hole's 25 um.
+
+
+@pytest.mark.parametrize("needle", ["demo", "eval"])
+@pytest.mark.parametrize("direction", DIRECTIONS)
+def test_on_the_calibrated_contact_a_graze_of_eleven_micrometres_threads(needle, direction):
+    # 22 um off: a push of 11 um (demonstration tip), under the slip limit.
+    outcome, rim, reward = thread_vertically(_offset(22.0, direction), needle=needle)
+    assert rim
+    assert outcome == SUCCESS and reward == 1.0
+
+
+@pytest.mark.parametrize("direction", DIRECTIONS)
+def test_on_the_calibrated_contact_a_push_past_the_slip_limit_bends_the_fme(direction):
+    # 24 um off with the demonstration tip: a 13 um push, so the rim sticks and is dragged.
+    outcome, rim, _ = thread_vertically(_offset(24.0, direction), needle="demo")
+    assert rim
+    assert outcome == FME_BENT
+
+
+@pytest.mark.parametrize("needle", ["demo", "eval"])
+@pytest.mark.parametrize("direction", DIRECTIONS)
+@pytest.mark.parametrize("outside", [1.0, 5.0, 10.0])
+def test_on_the_calibrated_contact_an_axis_outside_the_hole_presses_the_fme(
+    needle, direction, outside
+):
+    outcome, rim, _ = thread_vertically(_offset(25.0 + outside, direction), needle=needle)
+    assert not rim
+    assert outcome == FME_PUSHED
 
 
 @pytest.mark.parametrize("offset", [(0.0, 200.0), (0.0, -200.0), (-200.0, 0.0), (150.0, 0.0)])

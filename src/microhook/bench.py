@@ -14,6 +14,7 @@ import sys
 TARGETS: dict[str, str] = {
     "sim": "microhook.sim.bench:bench_sim",
     "contact": "microhook.demo.operator:bench_contact",
+    "contact-calibration": "microhook.demo.operator:bench_contact_calibration",
     "features": "microhook.policy.bench:bench_features",
     "train": "microhook.train.bench:bench_train",
     "policy": "microhook.train.bench:bench_policy",

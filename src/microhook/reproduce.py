@@ -44,6 +44,7 @@ from microhook.evaluate.video import write_video
 from microhook.files import read_json_record, write_json_atomic
 from microhook.overrides import add_override_argument, parse_overrides
 from microhook.policy.configuration_microhook import CNN_BACKBONE, PRESETS, PolicyConfig, preset
+from microhook.sim.cli import add_contact_argument
 from microhook.sim.config import BUILTIN_SETUPS
 from microhook.sim.env import HookingEnv
 from microhook.sim.show import contact_sheet
@@ -81,6 +82,8 @@ class PipelineOptions:
     """Stages to rerun even when their marker says they are done."""
     ray: str | None = None
     """A Ray cluster's address for the evaluate stage (None: local worker processes)."""
+    contact: str | None = None
+    """A named contact for the demonstrations and the evaluation (None: the setups')."""
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -98,6 +101,8 @@ class PipelineOptions:
         ):
             if value is not None and value < least:
                 raise ValueError(f"{name} {value}: expected at least {least}")
+        if self.contact is not None and self.corrections:
+            raise ValueError("--contact: not with --corrections (their rollouts use the setups')")
         for name in (*self.stages, *self.redo):
             if name not in STAGES:
                 raise ValueError(f"stage {name!r}: expected one of {list(STAGES)}")
@@ -131,7 +136,7 @@ def write_rollout_video(path: Path, setup: str = "standard", seed: int = 0) -> d
     """Play the scripted expert once and write the microscope view as MP4."""
     env = HookingEnv(setup)
     image, info = env.reset(seed=seed)
-    expert = ScriptedExpert(ExpertConfig(), env.R_CR, env.setup.optics, seed)
+    expert = ScriptedExpert(ExpertConfig(), env.R_CR, env.setup.optics, env.scene.entropy)
     frames, labels = [], []
     while True:
         command = expert.act(info)
@@ -161,7 +166,9 @@ def _stage_collect(out: Path, options: PipelineOptions) -> dict[str, object]:
             noun = "demonstration" if options.episodes == 1 else "demonstrations"
             print(f"[collect] keeping the {options.episodes} {noun} in {demos}")
             return report
-    return collect(demos, options.episodes, setup="standard", needle="demo").as_dict()
+    return collect(
+        demos, options.episodes, setup="standard", needle="demo", contact=options.contact
+    ).as_dict()
 
 
 BASELINES = ["microhookact_noadapt", "dinov3act", "microact3d", "hlf"]
@@ -372,7 +379,7 @@ def _stage_evaluate(out: Path, options: PipelineOptions) -> dict[str, object]:
     protocols = ["paper", "extended"] if options.extended else ["paper"]
     results_dir = out / "results"
     results_dir.mkdir(exist_ok=True)
-    config = RolloutConfig(max_cycles=options.max_cycles)
+    config = RolloutConfig(max_cycles=options.max_cycles, contact=options.contact)
     summary: dict[str, object] = {}
     # Wall time of the rollouts evaluated in this run (saved ones are not timed again);
     # on Ray, from the sweep's start until the entry's last rollout is back.
@@ -459,6 +466,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--all-methods", action="store_true", help="also the four baselines and Table II"
     )
     parser.add_argument("--extended", action="store_true", help="also 50 rollouts per setup")
+    add_contact_argument(parser)
     parser.add_argument(
         "--ray",
         metavar="ADDRESS",
@@ -502,6 +510,8 @@ def stage_scope(name: str, options: PipelineOptions) -> dict[str, object]:
     if options.policy_overrides and name in ("train", "correct", "evaluate", "report"):
         # Only when given, so that the markers of runs without overrides stay valid.
         scope["overrides"] = list(options.policy_overrides)
+    if options.contact is not None and name != "preview":
+        scope["contact"] = options.contact
     if name == "report" and options.table_two_frames != TABLE_TWO_FRAMES:
         scope["table_two_frames"] = options.table_two_frames
     return scope

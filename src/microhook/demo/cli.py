@@ -8,6 +8,7 @@ from pathlib import Path
 
 from microhook.demo.collect import collect
 from microhook.overrides import add_override_argument, parse_overrides
+from microhook.sim.cli import add_contact_argument
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -19,6 +20,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--needle", default="demo", help="needle: demo, eval or .yaml path")
     parser.add_argument("--first-seed", type=int, default=0, help="seed of the first take")
     parser.add_argument("--out", type=Path, required=True, help="output directory")
+    add_contact_argument(parser)
     add_override_argument(
         parser, "override an operator parameter (an ExpertConfig field), e.g. aim_spread_um=4"
     )
@@ -47,6 +49,7 @@ def _collect(args: argparse.Namespace) -> int:
         first_seed=args.first_seed,
         config=config,
         variation=variation,
+        contact=args.contact,
     )
     summary = report.as_dict()
     print(

@@ -182,7 +182,7 @@ def run_expert(
 ) -> Episode:
     """Play one expert episode on the scene of ``seed``; returns it (successful or not)."""
     image, info = env.reset(seed=seed)
-    expert = ScriptedExpert(config, env.R_CR, env.setup.optics, seed)
+    expert = ScriptedExpert(config, env.R_CR, env.setup.optics, env.scene.entropy)
     recorder = Recorder(env, source)
     while True:
         command = expert.act(info)
@@ -242,17 +242,19 @@ def collect(
     max_attempts: int | None = None,
     progress: bool = True,
     variation: NeedleVariation = NeedleVariation(),
+    contact: str | None = None,
 ) -> CollectionReport:
     """Collect ``episodes`` successful expert demonstrations into ``out``.
 
     Seeds run from ``first_seed`` up; a failed take is discarded and the next seed is
     tried, up to ``max_attempts`` (default: twice the request). With an active
-    ``variation`` each take's needle is drawn around ``needle`` from its seed.
+    ``variation`` each take's needle is drawn around ``needle`` from its seed; ``contact``
+    names a contact instead of the setup's.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     base_needle = load_needle(needle)
-    env = HookingEnv(setup, needle=base_needle)
+    env = HookingEnv(setup, needle=base_needle, contact=contact)
     report = CollectionReport(
         setup=env.setup.name,
         needle=needle,

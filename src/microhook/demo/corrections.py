@@ -98,7 +98,7 @@ def correct_rollout(
     """
     image, info = env.reset(seed=seed)
     policy.reset()
-    expert = ScriptedExpert(expert_config, env.R_CR, env.setup.optics, seed)
+    expert = ScriptedExpert(expert_config, env.R_CR, env.setup.optics, env.scene.entropy)
     thread_axis_C = env.R_CR @ np.array([0.0, 0.0, 1.0])
     positions = [np.asarray(info["position_R"], dtype=float)]
     touched = False

@@ -71,8 +71,15 @@ class ExpertConfig:
     """Half-width of the per-episode spread of the aim point along v around
     ``aim_offset_um`` (uniform): where in the loop a person aims varies from take to take,
     and with it the depth at which the tip meets the far rim."""
-    reaction_delay_cycles: int = 1
-    """Cycles between seeing and acting (150 ms each); a person's is about 2 (300 ms)."""
+    reaction_delay_cycles: int = 2
+    """Cycles between seeing and acting (150 ms each): a person's 300 ms. After an
+    in-plane key press the operator waits until the press could show in what they see
+    (this many cycles) before pressing that axis again, so the lag does not make them
+    overshoot."""
+    switch_lag_cycles: int = 0
+    """Extra cycles between seeing the contact and switching to threading, the alignment
+    unchanged (0: a person's switch; ``microhook bench contact`` measures the contact's
+    switch window with it)."""
     position_noise_px: float = 0.4
     """Tip localisation error (std) when in focus."""
     blur_noise_gain: float = 0.3
@@ -88,10 +95,11 @@ class ExpertConfig:
     tip in focus read anywhere from 0 to 70 um."""
     overshoot_probability: float = 0.12
     """Chance that an in-plane key is pressed once too often."""
-    contact_cue: str = "state"
-    """How the contact is seen. ``state``: the loop's true deflection exceeds
-    ``deflection_cue_um`` (read from the simulator, privileged); ``image``: the loop has
-    moved ``contact_cue_px`` in the image, as a person sees it."""
+    contact_cue: str = "image"
+    """How the contact is seen. ``image`` (a person's): the loop has moved
+    ``contact_cue_px`` in the image; ``state``: the loop's true deflection exceeds
+    ``deflection_cue_um`` (read from the simulator: a privileged cue, about 0.4 px, which
+    the image barely shows)."""
     deflection_cue_um: float = 1.0
     """``state`` cue: loop deflection (um, any direction) at which the contact is seen."""
     contact_cue_px: float = 2.0
@@ -103,15 +111,22 @@ class ExpertConfig:
     the resulting misalignment later and corrects it, as people do. Without slips the
     demonstrations hold the tip within a few um of the loop's axis all the way in, and a
     policy never sees how to recover from a larger in-plane error near focus."""
-    slip_steps: tuple[int, int] = (1, 3)
+    slip_steps: tuple[int, int] = (1, 2)
     """Range of presses of one slip: medium steps while approaching, fine steps in fine
-    alignment."""
+    alignment. A slipped finger presses once and a misread axis gets the presses meant for
+    the other one, which are one or two (``overshoot_probability``)."""
 
     def __post_init__(self) -> None:
         if self.contact_cue not in ("state", "image"):
             raise ValueError(
                 f"ExpertConfig field 'contact_cue': expected 'state' or 'image', "
                 f"got {self.contact_cue!r}"
+            )
+        if self.switch_lag_cycles < 0 or self.reaction_delay_cycles < 0:
+            raise ValueError(
+                "ExpertConfig fields 'reaction_delay_cycles' and 'switch_lag_cycles': "
+                f"expected cycles >= 0, got {self.reaction_delay_cycles!r} and "
+                f"{self.switch_lag_cycles!r}"
             )
         if not self.aim_spread_um >= 0.0:
             raise ValueError(
@@ -146,7 +161,9 @@ class Command:
 class ScriptedExpert:
     """Plays one episode; call ``act(info)`` once per cycle with the env's info dict."""
 
-    def __init__(self, config: ExpertConfig, R_CR: np.ndarray, optics: Any, seed: int) -> None:
+    def __init__(
+        self, config: ExpertConfig, R_CR: np.ndarray, optics: Any, seed: int | Sequence[int]
+    ) -> None:
         self.config = config
         self.R_CR = np.asarray(R_CR)
         self.optics = optics
@@ -158,6 +175,15 @@ class ScriptedExpert:
         self._loop_noise = np.zeros(2)
         self.last_seen: dict[str, Any] = {}
         """The (delayed) perception the last command was based on."""
+        self._cycle = 0
+        self._pressed_at = np.full(2, -np.inf)
+        """Cycle of the last intended key press on X (C's and R's are the same) and C's Y."""
+        self._cue_cycle: int | None = None
+        """Cycle at which the contact was seen."""
+        self._loop_at_rest: np.ndarray | None = None
+        """The loop's image position (C's XY, um) as seen when fine alignment began: the
+        loop stands still until touched, so the operator aligns to where it rests and does
+        not chase it once the needle pushes it."""
         self.aim_v_um = config.aim_offset_um
         """This episode's aim point along v relative to the loop centre."""
         if config.aim_spread_um > 0.0:
@@ -181,7 +207,8 @@ class ScriptedExpert:
             info["tip_defocus_um"], self.optics, c.blur_judgement_error * self.rng.normal()
         )
         return {
-            "error_xy": loop_xy + np.array([0.0, self.aim_v_um]) - tip_xy,
+            "tip_xy": tip_xy,
+            "loop_xy": loop_xy,
             "defocus": defocus,
             "deflected": self._sees_contact(info["deflection_R"]),
         }
@@ -198,16 +225,22 @@ class ScriptedExpert:
         shift_C = self.R_CR @ np.asarray(deflection_R, dtype=float)
         return float(np.hypot(shift_C[0], shift_C[1])) / self.optics.um_per_px
 
+    def _waiting(self, axis: int) -> bool:
+        """Whether a press on ``axis`` is too recent to show in what is seen now."""
+        return self._cycle - self._pressed_at[axis] <= self.config.reaction_delay_cycles
+
     def _key_steps(
         self, error: np.ndarray, tolerance: float, fine_only: bool = False
     ) -> np.ndarray:
-        """In-plane key presses for each axis: fixed increments, sometimes one too many."""
+        """In-plane key presses for each axis: fixed increments, sometimes one too many,
+        none on an axis whose last press cannot be seen yet."""
         c = self.config
         move = np.zeros(2)
         for axis in range(2):
             e = error[axis]
-            if abs(e) <= tolerance:
+            if abs(e) <= tolerance or self._waiting(axis):
                 continue
+            self._pressed_at[axis] = self._cycle
             if fine_only or abs(e) <= 12.0:
                 step = c.fine_step_um
             elif abs(e) <= 60.0:
@@ -224,14 +257,27 @@ class ScriptedExpert:
         """The command for this cycle, from what was seen ``reaction_delay`` cycles ago."""
         self._seen.append(self._perceive(info))
         seen = self.last_seen = self._seen[0]
+        command = self._command(seen)
+        self._cycle += 1
+        return command
+
+    def _command(self, seen: dict[str, Any]) -> Command:
         c = self.config
-        if self.stage == THREADING or (self.stage == FINE and seen["deflected"]):
+        loop = seen["loop_xy"] if self._loop_at_rest is None else self._loop_at_rest
+        seen["error_xy"] = loop + np.array([0.0, self.aim_v_um]) - seen["tip_xy"]
+        if self.stage == FINE and seen["deflected"] and self._cue_cycle is None:
+            self._cue_cycle = self._cycle
+        switch = (
+            self._cue_cycle is not None and self._cycle >= self._cue_cycle + c.switch_lag_cycles
+        )
+        if self.stage == THREADING or switch:
             self.stage = THREADING
             self.threading = True
             error_x = seen["error_xy"][0]
             correction = 0.0
-            if abs(error_x) > c.thread_tolerance_um:
+            if abs(error_x) > c.thread_tolerance_um and not self._waiting(0):
                 correction = np.sign(error_x) * c.thread_correction_um
+                self._pressed_at[0] = self._cycle
             delta = np.array([correction, 0.0, c.thread_step_um])
             return Command(delta, "R", True, THREADING)
         error = seen["error_xy"]
@@ -249,10 +295,13 @@ class ScriptedExpert:
                 fix = fix + self._slip(c.medium_step_um)
                 return Command(np.array([fix[0], fix[1], dz]), "C", False, APPROACH)
             self.stage = FINE
-        # Fine alignment and the advance go together: small corrections while creeping in.
-        fix = self._key_steps(error, c.fine_tolerance_um, fine_only=True)
+            self._loop_at_rest = seen["loop_xy"]
+        # Fine alignment and the advance go together: small corrections while creeping in,
+        # but no advance onto the loop's plane while the tip is visibly off its axis.
+        fix = self._key_steps(error, c.fine_tolerance_um)
         fix = fix + self._slip(c.fine_step_um)
-        return Command(np.array([fix[0], fix[1], c.contact_step_um]), "C", False, FINE)
+        dz = c.contact_step_um if np.abs(error).max() <= c.approach_tolerance_um else 0.0
+        return Command(np.array([fix[0], fix[1], dz]), "C", False, FINE)
 
     def _slip(self, step: float) -> np.ndarray:
         """An unwanted in-plane key press on a random axis and side (usually none)."""
@@ -276,7 +325,7 @@ class ExpertController(Controller):
     """The scripted expert as a controller: a one-step chunk per cycle from the
     observation's ``info`` (the simulator's ground truth, through the expert's perception
     model). Each rollout gets a fresh expert whose operator noise is seeded with the
-    rollout's scene seed (as in collection), so a rollout's result does not depend on
+    rollout's scene stream (as in collection), so a rollout's result does not depend on
     which worker ran it or what it ran before."""
 
     def __init__(self, config: ExpertConfig | None = None) -> None:
@@ -287,7 +336,7 @@ class ExpertController(Controller):
         self.experts: dict[int, ScriptedExpert] = {}
 
     def start(self, rollout: int) -> None:
-        # The expert is made on the rollout's first frame, whose info names the scene seed.
+        # The expert is made on the rollout's first frame, whose info names the scene stream.
         self.experts.pop(rollout, None)
 
     def predict_action_chunks(
@@ -298,7 +347,7 @@ class ExpertController(Controller):
             if "info" not in observation:
                 raise ValueError("observation: the expert needs 'info' (the simulator's)")
             if rollout not in self.experts:
-                seed = int(observation["info"]["seed"])
+                seed = observation["info"]["scene_entropy"]
                 self.experts[rollout] = ScriptedExpert(self.config, self.R_CR, self.optics, seed)
             command = self.experts[rollout].act(observation["info"])
             delta = command.delta if command.frame == "C" else self.R_CR @ command.delta

@@ -12,17 +12,13 @@ from microhook.demo.expert import EXPERT_EXECUTED_STEPS, ExpertConfig
 from microhook.devices import add_device_arguments
 from microhook.evaluate.figures import table_one_markdown
 from microhook.evaluate.rollout import RolloutConfig
-from microhook.evaluate.runner import (
-    PROTOCOLS,
-    ControllerSpec,
-    evaluate,
-    protocol_jobs,
-    summarise,
-)
+from microhook.evaluate.runner import ControllerSpec, evaluate, summarise
 from microhook.files import write_json_atomic, write_text_atomic
 from microhook.overrides import add_override_argument, parse_overrides
 from microhook.policy.configuration_microhook import PolicyConfig
+from microhook.sim.cli import add_contact_argument
 from microhook.sim.config import to_dict
+from microhook.sim.protocols import PROTOCOLS, protocol_jobs
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -38,6 +34,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--needle", default="eval", help="needle name or YAML (default: eval)")
     parser.add_argument("--workers", type=int, help="worker processes (default: all cores)")
     parser.add_argument("--video", action="store_true", help="also write one MP4 per rollout")
+    add_contact_argument(parser)
+    parser.add_argument(
+        "--paired",
+        action="store_true",
+        help="every setup draws the scene of the seed alone, the same geometry under each "
+        "look (default: each setup its own scenes, independent trials)",
+    )
     parser.add_argument(
         "--batch-size",
         type=int,
@@ -96,7 +99,9 @@ def _evaluate(args: argparse.Namespace) -> int:
             precision=args.precision,
         )
         name = run.name
-    config = RolloutConfig(needle=args.needle, max_cycles=args.max_cycles)
+    config = RolloutConfig(
+        needle=args.needle, max_cycles=args.max_cycles, contact=args.contact, paired=args.paired
+    )
     if args.batch_size is not None and args.batch_size < 1:
         raise ValueError(f"--batch-size {args.batch_size}: expected at least 1")
     if args.ray is not None and args.workers is not None:

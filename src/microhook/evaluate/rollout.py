@@ -46,6 +46,11 @@ class RolloutConfig:
     """Time limit (None: the setup's, 400 cycles = 60 s)."""
     noise: bool | None = None
     """Sensor noise (None: the setup's)."""
+    contact: str | None = None
+    """A named contact (``microhook.sim.config.CONTACTS``) instead of the setup's own."""
+    paired: bool = False
+    """Every setup draws the scene of the seed alone (the same geometry under each look)
+    instead of its own."""
 
 
 @dataclass
@@ -102,7 +107,12 @@ class _Episode:
         self.record_frames = record_frames
         self.record_calls = record_calls
         self.env = env_factory(
-            setup, needle=config.needle, noise=config.noise, max_cycles=config.max_cycles
+            setup,
+            needle=config.needle,
+            noise=config.noise,
+            max_cycles=config.max_cycles,
+            contact=config.contact,
+            paired=config.paired,
         )
         self.image, self.info = self.env.reset(seed=seed)
         self.positions = [self.info["position_R"]]

@@ -1,13 +1,7 @@
 """Evaluation protocols, run in parallel worker processes, and the per-method table.
 
-Protocols (fixed seeds, the same for every method, so comparisons are paired):
-
-* ``paper``: Standard 10, each other setup 5 (30 rollouts), as Table I;
-* ``extended``: 50 per setup (250 rollouts), reported with Wilson 95 % intervals.
-
-Evaluation seeds start at ``EVAL_SEED_BASE`` and never meet the demonstrations' seeds
-(collection counts up from 0). Hard Position's blocks follow the seed, so consecutive
-seeds test the blocks in sequence, as the paper does.
+The protocols (``microhook.sim.protocols``: fixed seeds, the same for every method, so
+comparisons are paired) run here.
 
 A policy's rollouts run batched: each worker process steps ``batch_size`` envs in
 lockstep and sends their frames through the backbone and heads as one batch
@@ -31,35 +25,12 @@ from tqdm import tqdm
 from microhook.control import Controller
 from microhook.evaluate.metrics import wilson_interval
 from microhook.evaluate.rollout import RolloutConfig, RolloutResult, rollout, rollout_batch
-from microhook.sim.config import BUILTIN_SETUPS
+from microhook.sim.protocols import protocol_jobs
 from microhook.workers import context as workers_context
 from microhook.workers import pool as worker_pool
 
 if TYPE_CHECKING:
     from microhook.demo.expert import ExpertConfig
-
-EVAL_SEED_BASE = 100_000
-PROTOCOLS: dict[str, dict[str, int]] = {
-    "paper": {
-        "standard": 10,
-        "hard_position": 5,
-        "new_background": 5,
-        "new_angle": 5,
-        "new_fme": 5,
-    },
-    "extended": dict.fromkeys(BUILTIN_SETUPS, 50),
-}
-
-
-def protocol_jobs(protocol: str, per_setup: int | None = None) -> list[tuple[str, int]]:
-    """(setup, seed) of every rollout of a protocol (at most ``per_setup`` per setup)."""
-    if protocol not in PROTOCOLS:
-        raise ValueError(f"unknown protocol {protocol!r}; choose one of {sorted(PROTOCOLS)}")
-    return [
-        (setup, EVAL_SEED_BASE + i)
-        for setup, count in PROTOCOLS[protocol].items()
-        for i in range(count if per_setup is None else min(count, per_setup))
-    ]
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,24 @@ import yaml
 SETUP_DIR = Path(__file__).parent / "setups"
 BUILTIN_SETUPS = ("standard", "hard_position", "new_background", "new_angle", "new_fme")
 
+CALIBRATED_CONTACT_TOLERANCE = 1.75
+"""The default ``fme.contact_tolerance``: the strictest swept member of the thresholds
+family that meets the paper's evidence about its operator (``microhook bench
+contact-calibration``, docs/simulator.md, "Calibration")."""
+
+CONTACTS: dict[str, dict[str, Any]] = {
+    "calibrated": {
+        "contact_model": "thresholds",
+        "contact_tolerance": CALIBRATED_CONTACT_TOLERANCE,
+    },
+    "strict": {"contact_model": "thresholds", "contact_tolerance": 1.0},
+    "mechanics": {"contact_model": "mechanics"},
+}
+"""Named contacts: the FME fields a setup's ``contact: NAME`` (or a command's
+``--contact NAME``) sets. ``calibrated`` is the default; ``strict`` the thresholds model
+unscaled, under which no person-like operator hooks; ``mechanics`` the contact derived
+from the ribbon's beam mechanics and friction."""
+
 
 class SetupError(ValueError):
     """A setup or needle file is malformed; the message names the file and the field."""
@@ -159,14 +177,23 @@ class FMEConfig:
     bend_drag_um: float = 100.0
     """Drag of the loop, carried down with the needle, that counts as the FME bent with
     the needle tip (the paper's failure); also the push from above that bends it."""
+    contact_tolerance: float = CALIBRATED_CONTACT_TOLERANCE
+    """thresholds model: one factor on the four rim limits below (slip, stick, lateral,
+    drag), the calibrated contact's single parameter (docs/simulator.md, "Calibration").
+    1 is the ``strict`` contact. The push from above (``max_push_um``) is not scaled: it is
+    not a graze of the rim."""
     slip_deflection_um: float = 6.5
-    """thresholds model: lateral rim deflection below which the needle slides along the rim."""
+    """thresholds model: lateral rim deflection below which the needle slides along the
+    rim (times ``contact_tolerance``)."""
     stick_deflection_um: float = 7.5
-    """thresholds model: deflection at which the rim sticks and is dragged along."""
+    """thresholds model: deflection at which the rim sticks and is dragged along (times
+    ``contact_tolerance``)."""
     max_lateral_deflection_um: float = 14.0
-    """thresholds model: lateral deflection beyond which the loop is bent off."""
+    """thresholds model: lateral deflection beyond which the loop is bent off (times
+    ``contact_tolerance``)."""
     max_drag_um: float = 25.0
-    """thresholds model: downward drag beyond which the FME is bent with the needle."""
+    """thresholds model: downward drag beyond which the FME is bent with the needle (times
+    ``contact_tolerance``)."""
     max_push_um: float = 12.0
     """thresholds model: downward push from above beyond which the FME is bent."""
 
@@ -288,6 +315,7 @@ _POSITIVE = {
     "support_width_um",
     "youngs_modulus_gpa",
     "bend_drag_um",
+    "contact_tolerance",
     "slip_deflection_um",
     "stick_deflection_um",
     "max_lateral_deflection_um",
@@ -436,6 +464,10 @@ def _read_raw(path: Path, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
         data = {}
     if not isinstance(data, dict):
         raise SetupError(f"{path}: expected a mapping of fields at the top level")
+    contact = data.pop("contact", None)
+    if contact is not None:
+        # The named contact's fields, under any fme fields the file sets beside it.
+        data = _merge({"fme": contact_fields(contact, f"{path}: field 'contact'")}, data)
     parent = data.pop("inherits", None)
     if parent is None:
         return data
@@ -446,10 +478,20 @@ def _read_raw(path: Path, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
     return _merge(_read_raw(parent_path, (*chain, path.resolve())), data)
 
 
-def load_setup(name_or_path: str | Path) -> SetupConfig:
-    """Load a built-in setup by name or a user's YAML file, with validation."""
+def contact_fields(name: str, where: str = "contact") -> dict[str, Any]:
+    """The FME fields of the named contact (``CONTACTS``)."""
+    if name not in CONTACTS:
+        raise SetupError(f"{where}: expected one of {sorted(CONTACTS)}, got {name!r}")
+    return dict(CONTACTS[name])
+
+
+def load_setup(name_or_path: str | Path, contact: str | None = None) -> SetupConfig:
+    """Load a built-in setup by name or a user's YAML file, with validation; ``contact``
+    names a contact (``CONTACTS``) that replaces the setup's own."""
     path = _resolve(name_or_path)
     raw = _read_raw(path)
+    if contact is not None:
+        raw = _merge(raw, {"fme": contact_fields(contact, "--contact")})
     return _build(SetupConfig, raw, "", str(path))
 
 

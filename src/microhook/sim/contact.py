@@ -115,13 +115,13 @@ class ContactModel:
             if push > 0.0:
                 state.contact = state.rim_contact = True
                 lateral = scene.frame_axes.T @ (push * direction)
-                if push > cfg.slip_deflection_um and tip[2] > previous[2]:
-                    stick = (push - cfg.slip_deflection_um) / (
-                        cfg.stick_deflection_um - cfg.slip_deflection_um
-                    )
+                k = cfg.contact_tolerance
+                slip, stick_full = k * cfg.slip_deflection_um, k * cfg.stick_deflection_um
+                if push > slip and tip[2] > previous[2]:
+                    stick = (push - slip) / (stick_full - slip)
                     state.drag_um += min(stick, 1.0) * (tip[2] - previous[2])
                 state.deflection_R = np.array([lateral[0], lateral[1], state.drag_um])
-                if push > cfg.max_lateral_deflection_um or state.drag_um > cfg.max_drag_um:
+                if push > k * cfg.max_lateral_deflection_um or state.drag_um > k * cfg.max_drag_um:
                     state.outcome = FME_BENT
                     return
             else:

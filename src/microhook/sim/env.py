@@ -20,6 +20,7 @@ state and, when the episode ends, ``outcome`` (success or the failure cause).
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
@@ -27,7 +28,13 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from microhook.sim.config import NeedleConfig, SetupConfig, load_needle, load_setup
+from microhook.sim.config import (
+    NeedleConfig,
+    SetupConfig,
+    contact_fields,
+    load_needle,
+    load_setup,
+)
 from microhook.sim.contact import OUT_OF_VIEW, SUCCESS, TIME_LIMIT, ContactModel
 from microhook.sim.geometry import Camera, rotation_camera_from_robot
 from microhook.sim.render import Renderer, ground_truth
@@ -75,8 +82,12 @@ def action_bound_um(setup: SetupConfig, action_frame: Literal["C", "R"]) -> np.n
     return step * np.abs(R_CR).sum(axis=1)
 
 
-def _as_setup(setup: str | Path | SetupConfig) -> SetupConfig:
-    return setup if isinstance(setup, SetupConfig) else load_setup(setup)
+def _as_setup(setup: str | Path | SetupConfig, contact: str | None) -> SetupConfig:
+    if not isinstance(setup, SetupConfig):
+        return load_setup(setup, contact)
+    if contact is None:
+        return setup
+    return setup.replace(fme=dataclasses.replace(setup.fme, **contact_fields(contact)))
 
 
 def _as_needle(needle: str | Path | NeedleConfig | None) -> NeedleConfig | None:
@@ -99,6 +110,9 @@ class HookingEnv(gymnasium.Env):
         max_cycles: int | None = None,
         render_mode: Literal["rgb_array"] | None = None,
         obs_type: Literal["pixels", "pixels_agent_pos"] = "pixels",
+        images: bool = True,
+        contact: str | None = None,
+        paired: bool = False,
     ) -> None:
         if action_frame not in ("C", "R"):
             raise ValueError(f"action_frame: expected 'C' or 'R', got {action_frame!r}")
@@ -106,13 +120,19 @@ class HookingEnv(gymnasium.Env):
             raise ValueError(f"render_mode: expected None or 'rgb_array', got {render_mode!r}")
         if obs_type not in OBS_TYPES:
             raise ValueError(f"obs_type: expected one of {OBS_TYPES}, got {obs_type!r}")
-        self.setup = _as_setup(setup)
+        self.setup = _as_setup(setup, contact)
+        self.paired = paired
+        """Scenes drawn from the seed alone, the same geometry in every setup."""
         self.needle_config = _as_needle(needle)
         self.action_frame = action_frame
         self.noise = noise
         self.max_cycles = max_cycles or self.setup.episode.max_cycles
         self.render_mode = render_mode
         self.obs_type = obs_type
+        self.images = images
+        """False: no frame is rendered and the pixels stay black; the ground truth in
+        ``info`` and the outcomes are the same (for the operator benchmark, which reads
+        only the ground truth, at a fraction of the cost)."""
         n = self.setup.optics.roi_px
         pixels = spaces.Box(0, 255, (n, n, 3), dtype=np.uint8)
         if obs_type == "pixels":
@@ -133,8 +153,8 @@ class HookingEnv(gymnasium.Env):
     ) -> tuple[Observation, dict[str, Any]]:
         super().reset(seed=seed)
         scene_seed = int(seed) if seed is not None else int(self.np_random.integers(2**31))
-        self.scene = sample_scene(self.setup, scene_seed, self.needle_config)
-        self.renderer = Renderer(self.scene, noise=self.noise)
+        self.scene = sample_scene(self.setup, scene_seed, self.needle_config, self.paired)
+        self.renderer = Renderer(self.scene, noise=self.noise) if self.images else None
         self.contact = ContactModel(self.scene)
         tip = self.scene.tip_start_R
         if options and "tip_R" in options:
@@ -143,7 +163,7 @@ class HookingEnv(gymnasium.Env):
                 raise ValueError(f"options['tip_R']: expected 3 finite numbers (um), got {tip}")
         self.stage = Stage(tip)
         self.cycle = 0
-        self._image = self.renderer.render(self.stage.position_R, np.zeros(3), 0)
+        self._image = self._render(np.zeros(3))
         return self._observation(), self._info(None)
 
     def step(self, action: np.ndarray) -> tuple[Observation, float, bool, bool, dict[str, Any]]:
@@ -167,7 +187,7 @@ class HookingEnv(gymnasium.Env):
         truncated = not terminated and self.cycle >= self.max_cycles
         if truncated:
             outcome = TIME_LIMIT
-        self._image = self.renderer.render(after, state.deflection_R, self.cycle)
+        self._image = self._render(state.deflection_R)
         reward = 1.0 if outcome == SUCCESS else 0.0
         return self._observation(), reward, terminated, truncated, self._info(outcome)
 
@@ -191,6 +211,12 @@ class HookingEnv(gymnasium.Env):
     def R_CR(self) -> np.ndarray:
         return self.scene.camera.R_CR
 
+    def _render(self, deflection_R: np.ndarray) -> np.ndarray:
+        if self.renderer is None:
+            n = self.setup.optics.roi_px
+            return np.zeros((n, n, 3), dtype=np.uint8)
+        return self.renderer.render(self.stage.position_R, deflection_R, self.cycle)
+
     def _observation(self) -> Observation:
         if self.obs_type == "pixels":
             return self._image
@@ -209,4 +235,5 @@ class HookingEnv(gymnasium.Env):
             "deflection_R": state.deflection_R.copy(),
             "outcome": outcome,
             "seed": self.scene.seed,
+            "scene_entropy": self.scene.entropy,
         }

@@ -3,11 +3,14 @@
 The loop lies in the focal plane (the microscope is focused on it at the start of every
 rollout) at an image position drawn from the setup's loop region. The needle tip starts
 500-2000 um above the loop (R's -Z), inside the field of view and outside the depth of
-field. All randomness of a scene comes from ``numpy.random.default_rng(seed)``.
+field. All randomness of a scene comes from one stream, ``scene_entropy``: the seed with
+the setup's name, so that setups draw independent scenes from the same seed; a paired
+scene uses the seed alone, so that every setup shows the same geometry under its own look.
 """
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +38,9 @@ class Scene:
     """Initial needle tip position in {R}, um (integer: the stage has 1 um steps)."""
     texture_seed: int
     """Seed of the static textures (background, polyimide, illumination)."""
+    entropy: tuple[int, ...]
+    """The scene's random stream (``scene_entropy``); the scripted expert's noise is drawn
+    from it too."""
 
     @property
     def frame_axes(self) -> np.ndarray:
@@ -61,9 +67,19 @@ def _loop_image_position(setup: SetupConfig, seed: int, rng: np.random.Generator
     return centre + rng.uniform(-half, half)
 
 
-def sample_scene(setup: SetupConfig, seed: int, needle: NeedleConfig | None = None) -> Scene:
-    """Draw the scene of ``setup`` for ``seed`` (``needle`` overrides the setup's)."""
-    rng = np.random.default_rng(seed)
+def scene_entropy(setup_name: str, seed: int, paired: bool = False) -> tuple[int, ...]:
+    """The random stream of a scene: the seed and a CRC-32 of the setup's name (paired:
+    the seed alone, the same draws in every setup)."""
+    return (int(seed),) if paired else (int(seed), zlib.crc32(setup_name.encode()))
+
+
+def sample_scene(
+    setup: SetupConfig, seed: int, needle: NeedleConfig | None = None, paired: bool = False
+) -> Scene:
+    """Draw the scene of ``setup`` for ``seed`` (``needle`` overrides the setup's;
+    ``paired``: the draws of the seed alone, shared by every setup)."""
+    entropy = scene_entropy(setup.name, seed, paired)
+    rng = np.random.default_rng(entropy)
     needle_config = needle or setup.needle
     optics = setup.optics
     fme = setup.fme
@@ -101,4 +117,5 @@ def sample_scene(setup: SetupConfig, seed: int, needle: NeedleConfig | None = No
         holder_angle_rad=float(holder),
         tip_start_R=tip,
         texture_seed=int(rng.integers(2**31)),
+        entropy=entropy,
     )

@@ -48,9 +48,10 @@ def through_focus(setup: SetupConfig, seed: int = 0) -> list[np.ndarray]:
     return tiles
 
 
-def contact_sheet(setups: list[str], out: Path, seed: int = 0) -> Path:
-    """Write a PNG with one through-focus row per setup; returns the path."""
-    rows = [np.hstack(through_focus(load_setup(name), seed)) for name in setups]
+def contact_sheet(setups: list[str], out: Path, seed: int = 0, contact: str | None = None) -> Path:
+    """Write a PNG with one through-focus row per setup (``contact``: a named contact
+    instead of each setup's); returns the path."""
+    rows = [np.hstack(through_focus(load_setup(name, contact), seed)) for name in setups]
     sheet = np.vstack(rows)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
