@@ -2,15 +2,19 @@
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from microhook.sim.config import (
     BUILTIN_SETUPS,
+    CALIBRATED_CONTACT_TOLERANCE,
     SetupError,
     load_needle,
     load_setup,
     to_dict,
 )
+from microhook.sim.env import HookingEnv
+from microhook.sim.scene import sample_scene
 
 
 @pytest.mark.parametrize("name", BUILTIN_SETUPS)
@@ -78,3 +82,56 @@ def test_not_yaml_and_missing_file(tmp_path: Path):
         load_setup(tmp_path / "nothere.yaml")
     with pytest.raises(FileNotFoundError, match="built-in name"):
         load_setup("no_such_setup")
+
+
+def test_every_builtin_setup_has_the_calibrated_contact():
+    for name in BUILTIN_SETUPS:
+        fme = load_setup(name).fme
+        assert fme.contact_model == "thresholds"
+        assert fme.contact_tolerance == CALIBRATED_CONTACT_TOLERANCE == 1.75
+
+
+def test_a_named_contact_replaces_the_setups(tmp_path: Path):
+    assert load_setup("new_fme", contact="strict").fme.contact_tolerance == 1.0
+    assert load_setup("standard", contact="mechanics").fme.contact_model == "mechanics"
+    # The same from a setup file, with the file's own fme fields on top of it.
+    path = tmp_path / "strict.yaml"
+    path.write_text("inherits: standard\ncontact: strict\nfme:\n  max_drag_um: 30\n")
+    fme = load_setup(path).fme
+    assert (fme.contact_model, fme.contact_tolerance, fme.max_drag_um) == ("thresholds", 1.0, 30)
+    child = tmp_path / "child.yaml"
+    child.write_text(f"inherits: {path}\nname: child\n")
+    assert load_setup(child).fme.contact_tolerance == 1.0
+    env = HookingEnv("standard", contact="strict")
+    assert env.setup.fme.contact_tolerance == 1.0
+    assert HookingEnv(load_setup("standard"), contact="strict").setup.fme.contact_tolerance == 1.0
+
+
+def test_an_unknown_contact_names_the_field_and_the_choices(tmp_path: Path):
+    with pytest.raises(SetupError, match=r"--contact: expected one of \['calibrated'"):
+        load_setup("standard", contact="loose")
+    path = tmp_path / "bad.yaml"
+    path.write_text("inherits: standard\ncontact: loose\n")
+    with pytest.raises(SetupError, match=r"bad.yaml: field 'contact': expected one of"):
+        load_setup(path)
+
+
+def test_setups_draw_independent_scenes_from_one_seed_and_paired_ones_share_them():
+    seed = 105_000
+    scenes = {name: sample_scene(load_setup(name), seed) for name in BUILTIN_SETUPS}
+    loops = {tuple(np.round(s.loop_center_R, 3)) for s in scenes.values()}
+    starts = {tuple(s.tip_start_R) for s in scenes.values()}
+    assert len(loops) == len(starts) == len(BUILTIN_SETUPS)
+    # Reproducible, and the same draws in every setup when paired (New Angle's holder and
+    # Hard Position's blocks aside, the looks share their geometry).
+    again = sample_scene(load_setup("new_background"), seed)
+    assert np.array_equal(again.loop_center_R, scenes["new_background"].loop_center_R)
+    paired = [
+        sample_scene(load_setup(name), seed, paired=True)
+        for name in ("standard", "new_background", "new_fme")
+    ]
+    assert len({tuple(s.tip_start_R) for s in paired}) == 1
+    assert len({tuple(np.round(s.loop_center_R, 6)) for s in paired}) == 1
+    env = HookingEnv("new_angle", paired=True)
+    _, info = env.reset(seed=seed)
+    assert info["scene_entropy"] == (seed,)
