@@ -1,5 +1,6 @@
 """``microhook evaluate``: closed-loop rollouts of one trained run (or the scripted expert)
-on a protocol, written as per-rollout JSON plus a summary (JSON and Markdown)."""
+on a protocol, written as per-rollout JSON plus a summary (JSON and Markdown) and the
+report page ``report.html``."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from pathlib import Path
 from microhook.demo.expert import EXPERT_EXECUTED_STEPS, ExpertConfig
 from microhook.devices import add_device_arguments
 from microhook.evaluate.figures import table_one_markdown
+from microhook.evaluate.report_html import Evaluation, write_html_report
 from microhook.evaluate.rollout import RolloutConfig
 from microhook.evaluate.runner import (
     PROTOCOLS,
@@ -119,6 +121,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         "run": args.run,
         "protocol": args.protocol,
         "needle": args.needle,
+        "max_cycles": args.max_cycles,
         "executed_steps": EXPERT_EXECUTED_STEPS if spec.kind == "expert" else spec.executed_steps,
         **({"expert": to_dict(spec.expert)} if spec.expert else {}),
         "wall_time_s": seconds,
@@ -129,6 +132,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     intervals = args.protocol != "paper"
     markdown = table_one_markdown({name: summary["table"]}, intervals=intervals)
     write_text_atomic(out / "summary.md", f"# {name}, {args.protocol} protocol\n\n{markdown}\n")
+    videos = "videos" if args.video else None
+    evaluation = Evaluation(name, args.protocol, rollouts, str(out / "rollouts.json"), videos)
+    write_html_report(out, [evaluation], f"{name}, {args.protocol} protocol")
     print(
         json.dumps(
             {k: v for k, v in summary.items() if k != "table"}

@@ -49,14 +49,17 @@ PAPER_TABLE_II = {
 }
 
 
-def table_one_markdown(tables: dict[str, dict[str, Any]], intervals: bool = False) -> str:
-    """Measured Table I (one row per method) with the paper's row beneath each."""
-    setups = list(SETUP_TITLES)
-    head = "| Method | " + " | ".join(SETUP_TITLES[s] for s in setups) + " | Overall | Time (s) |"
-    lines = [head, "|" + " --- |" * (len(setups) + 3)]
+def table_one_rows(
+    tables: dict[str, dict[str, Any]], intervals: bool = False, paper: bool = True
+) -> list[dict[str, Any]]:
+    """Table I's rows: per method its measured row (cells "successes/rollouts", with the
+    Wilson 95 % interval when ``intervals``) and, when ``paper`` and the paper has the
+    method, the paper's row beneath it. Each row: ``label``, ``kind`` ("measured" or
+    "paper"), ``cells`` (the setups of ``SETUP_TITLES``, then overall) and ``time``."""
+    rows = []
     for method, table in tables.items():
         cells = []
-        for s in [*setups, "overall"]:
+        for s in [*SETUP_TITLES, "overall"]:
             row = table.get(s)
             if row is None:
                 cells.append("–")
@@ -67,19 +70,32 @@ def table_one_markdown(tables: dict[str, dict[str, Any]], intervals: bool = Fals
                 cell += f" [{low:.2f}, {high:.2f}]"
             cells.append(cell)
         time = table["overall"]["mean_time_s"]
-        cells.append(f"{time:.1f}" if time is not None else "–")
-        lines.append(
-            f"| {METHOD_TITLES.get(method, method)} (measured) | " + " | ".join(cells) + " |"
+        label = METHOD_TITLES.get(method, method)
+        rows.append(
+            {
+                "label": f"{label} (measured)",
+                "kind": "measured",
+                "cells": cells,
+                "time": f"{time:.1f}" if time is not None else "–",
+            }
         )
-        if method in PAPER_TABLE_I and not intervals:
+        if method in PAPER_TABLE_I and paper:
             wins, overall, ptime = PAPER_TABLE_I[method]
             counts = [10, 5, 5, 5, 5]
-            paper = [f"{w}/{n}" for w, n in zip(wins, counts, strict=True)]
-            lines.append(
-                f"| {METHOD_TITLES[method]} (paper) | "
-                + " | ".join(paper)
-                + f" | {overall}/30 | {ptime} |"
+            cells = [f"{w}/{n}" for w, n in zip(wins, counts, strict=True)] + [f"{overall}/30"]
+            rows.append(
+                {"label": f"{label} (paper)", "kind": "paper", "cells": cells, "time": str(ptime)}
             )
+    return rows
+
+
+def table_one_markdown(tables: dict[str, dict[str, Any]], intervals: bool = False) -> str:
+    """Measured Table I (one row per method) with the paper's row beneath each (not with
+    ``intervals``: the paper's 30 rollouts beside the extended protocol's 250)."""
+    head = "| Method | " + " | ".join(SETUP_TITLES.values()) + " | Overall | Time (s) |"
+    lines = [head, "|" + " --- |" * (len(SETUP_TITLES) + 3)]
+    for row in table_one_rows(tables, intervals, paper=not intervals):
+        lines.append(f"| {row['label']} | " + " | ".join(row["cells"]) + f" | {row['time']} |")
     return "\n".join(lines)
 
 

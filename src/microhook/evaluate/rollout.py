@@ -15,6 +15,11 @@ than ``stop_motion_um`` over the last ``stop_cycles`` cycles before succeeding.
 ``rollout`` runs one rollout; ``rollout_batch`` runs several in lockstep, one
 ``predict_action_chunks`` call per round for every env still running, with the same
 rules per env.
+
+Besides the outcome each rollout keeps what the report shows of it: the loop centre in
+{C} per cycle, the first cycle of rim contact, the cycle of the switch to threading
+(``threading_flag``), the last frame, and for a policy with object attention its map
+over the frame at a few calls spread over the rollout.
 """
 
 from __future__ import annotations
@@ -23,13 +28,45 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
+import cv2
 import numpy as np
 
 from microhook.control import ChunkOutput, Controller, chunk_steps
+from microhook.demo.expert import ExpertController
 from microhook.sim.contact import SUCCESS
 from microhook.sim.env import HookingEnv
 
 PREMATURE_STOP = "premature_stop"
+ATTENTION_SNAPSHOTS = 4
+"""Policy calls whose attention a rollout keeps, evenly spread from the first call."""
+SNAPSHOT_PX = 128
+"""Side of the frame kept with each attention snapshot."""
+
+
+def threading_flag(controller: Controller, rollout: int, output: ChunkOutput) -> bool | None:
+    """Whether ``controller`` is threading after ``output``, its call for rollout
+    ``rollout``: the scripted expert's own flag (its chunks carry none, so it is read from
+    the expert), HLF's threading stage (2), or for a policy predicting progress p >= 0
+    (eq. 6: p is 0 at the switch and positive while threading). None for a policy that
+    says neither (the plain ACT baselines)."""
+    if isinstance(controller, ExpertController):
+        return controller.experts[rollout].threading
+    stage = getattr(output, "stage", None)
+    if stage is not None:
+        return int(stage) == 2
+    progress = getattr(output, "progress", None)
+    return None if progress is None else float(progress) >= 0.0
+
+
+@dataclass
+class AttentionSnapshot:
+    """The object attention of one policy call over the frame it saw."""
+
+    cycle: int
+    frame: np.ndarray
+    """(SNAPSHOT_PX, SNAPSHOT_PX, 3) uint8, the frame downscaled."""
+    attention: np.ndarray
+    """(h, w) attention in [0, 1], the policy's token grid."""
 
 
 @dataclass(frozen=True)
@@ -70,6 +107,21 @@ class RolloutResult:
     """Policy outputs, when recorded (attention maps for figures)."""
     infos: list[dict[str, Any]] = field(default_factory=list)
     """Ground truth of the frame each policy call saw, when calls are recorded."""
+    loop_C: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    """(T+1, 3) loop centre in {C}, um (it moves when the needle drags the FME)."""
+    contact: list[bool] = field(default_factory=list)
+    """(T+1) the needle touches the FME, per cycle."""
+    commands_C: list[np.ndarray] = field(default_factory=list)
+    """(T) the move issued at each cycle, {C} um, before the stage's clip."""
+    rim_contact_cycle: int | None = None
+    """First cycle whose frame shows the tip on the loop's rim (None: never)."""
+    threading_cycle: int | None = None
+    """Cycle of the frame on which the controller switched to threading (None: never,
+    or a controller that does not say, see ``threading_flag``)."""
+    last_frame: np.ndarray | None = None
+    """The frame at the end."""
+    attention: list[AttentionSnapshot] = field(default_factory=list)
+    """A few calls' attention, evenly spread (policies with object attention)."""
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -106,30 +158,59 @@ class _Episode:
         )
         self.image, self.info = self.env.reset(seed=seed)
         self.positions = [self.info["position_R"]]
+        self.loops = [self.info["loop_R"]]
         self.result = RolloutResult(
             self.env.setup.name, seed, "", False, 0, 0.0, np.zeros(0), np.zeros(0)
         )
+        self.result.contact.append(bool(self.info["contact"]))
         self.outcome: str | None = None
+        self.calls = 0
+        self.stride = 1
+        """Calls between kept attention snapshots; doubles as the rollout goes on."""
 
     @property
     def observation(self) -> dict[str, Any]:
         return {"image": self.image, "info": self.info}
 
-    def execute(self, output: ChunkOutput) -> bool:
-        """Execute the first ``executed_steps`` steps of one call's chunk; True once the
-        rollout has ended."""
+    def _snapshot(self, attention: np.ndarray) -> None:
+        """Keep every ``stride``-th call's attention; when more than twice
+        ``ATTENTION_SNAPSHOTS`` are kept, double the stride and drop every other one, so a
+        rollout of any length keeps a few evenly spread calls in bounded memory."""
+        kept = self.result.attention
+        if (self.calls - 1) % self.stride:
+            return
+        frame = cv2.resize(self.image, (SNAPSHOT_PX, SNAPSHOT_PX), interpolation=cv2.INTER_AREA)
+        kept.append(AttentionSnapshot(self.info["cycle"], frame, np.asarray(attention, float)))
+        if len(kept) > 2 * ATTENTION_SNAPSHOTS:
+            kept[:] = kept[::2]
+            self.stride *= 2
+
+    def execute(self, output: ChunkOutput, threading: bool | None = None) -> bool:
+        """Execute the first ``executed_steps`` steps of one call's chunk, ``threading``
+        the controller's flag after it (``threading_flag``); True once the rollout has
+        ended."""
         config, result = self.config, self.result
+        self.calls += 1
         if self.record_calls:
             result.calls.append(output)
             result.infos.append(self.info)
         if getattr(output, "progress", None) is not None:
             result.progress.append(float(output.progress))
             result.w_local.append(float(output.w_local))
+        if getattr(output, "attention", None) is not None:
+            self._snapshot(output.attention)
+        if threading and result.threading_cycle is None:
+            result.threading_cycle = int(self.info["cycle"])
         for step in chunk_steps(output.chunk, self.executed_steps):
             if self.record_frames:
                 result.frames.append(self.image)
+            result.commands_C.append(step)
             self.image, _, terminated, truncated, self.info = self.env.step(step)
             self.positions.append(self.info["position_R"])
+            self.loops.append(self.info["loop_R"])
+            result.contact.append(bool(self.info["contact"]))
+            if self.info["rim_contact"] and result.rim_contact_cycle is None:
+                result.rim_contact_cycle = int(self.info["cycle"])
             if terminated or truncated:
                 self.outcome = self.info["outcome"]
                 break
@@ -152,6 +233,12 @@ class _Episode:
         result.time_s = self.info["time_s"]
         result.positions_R = positions_R
         result.positions_C = positions_R @ self.env.R_CR.T
+        result.loop_C = np.asarray(self.loops) @ self.env.R_CR.T
+        result.last_frame = self.image
+        kept = result.attention
+        if len(kept) > ATTENTION_SNAPSHOTS:
+            picks = np.linspace(0, len(kept) - 1, ATTENTION_SNAPSHOTS).round().astype(int)
+            result.attention = [kept[i] for i in picks]
         return result
 
 
@@ -169,9 +256,10 @@ def rollout(
         setup, seed, controller.executed_steps, config, record_frames, record_calls, env_factory
     )
     controller.reset()
-    while not episode.execute(controller.predict_action_chunk(episode.observation)):
-        pass
-    return episode.finish()
+    while True:
+        output = controller.predict_action_chunk(episode.observation)
+        if episode.execute(output, threading_flag(controller, 0, output)):
+            return episode.finish()
 
 
 def rollout_batch(
@@ -220,7 +308,7 @@ def rollout_batch(
         ids = list(running)
         outputs = controller.predict_action_chunks([running[i].observation for i in ids], ids)
         for i, output in zip(ids, outputs, strict=True):
-            if running[i].execute(output):
+            if running[i].execute(output, threading_flag(controller, i, output)):
                 results[i] = finish(i, running.pop(i).finish())
         fill()
     return [results[i] for i in range(len(results))]

@@ -127,15 +127,36 @@ def make_controller(spec: ControllerSpec, batch_size: int | None) -> tuple[Contr
     return controller, batch_size or default_batch_size(str(controller.device))
 
 
+THUMBNAIL_PX = 96
+"""Side of the last frame's thumbnail kept in each row."""
+
+
 def rollout_row(result: RolloutResult, video_dir: str | None) -> dict[str, Any]:
     """A rollout as saved in ``rollouts.json``, its video written to ``video_dir`` when
-    given (the row names the file)."""
+    given (the row names the file). Stills travel in the row as base64 JPEG, so that a
+    worker process or a Ray task returns them with the rest."""
+    from microhook.evaluate.video import jpeg_base64
+
     row = {
         **result.summary(),
         "positions_C": result.positions_C.tolist(),
         "progress": result.progress,
         "w_local": result.w_local,
+        # 1e-3 um: far below the stage's 1 um steps, in a third of the digits.
+        "loop_C": np.round(result.loop_C, 3).tolist(),
+        "rim_contact_cycle": result.rim_contact_cycle,
+        "threading_cycle": result.threading_cycle,
+        "thumbnail_jpeg": jpeg_base64(result.last_frame, THUMBNAIL_PX),
     }
+    if result.attention:
+        row["attention"] = [
+            {
+                "cycle": shot.cycle,
+                "frame_jpeg": jpeg_base64(shot.frame),
+                "map": np.round(shot.attention, 3).tolist(),
+            }
+            for shot in result.attention
+        ]
     if video_dir:
         from microhook.evaluate.video import write_video
 

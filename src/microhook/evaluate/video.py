@@ -1,7 +1,9 @@
-"""MP4 videos of the microscope view, written atomically (temporary file, rename)."""
+"""MP4 videos of the microscope view, written atomically (temporary file, rename), and
+small JPEG stills of it as base64 text (for JSON records)."""
 
 from __future__ import annotations
 
+import base64
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -35,3 +37,27 @@ def write_video(
                 writer.write(bgr)
         finally:
             writer.release()
+
+
+def jpeg_base64(image: np.ndarray, size: int | None = None, quality: int = 80) -> str:
+    """An RGB uint8 image as base64 JPEG text, resized to ``size`` px square when given."""
+    if size is not None:
+        image = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
+    ok, data = cv2.imencode(
+        ".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]
+    )
+    if not ok:
+        raise ValueError(f"image {image.shape}: JPEG encoding failed")
+    return base64.b64encode(data.tobytes()).decode("ascii")
+
+
+def decode_jpeg_base64(text: str, where: str) -> np.ndarray:
+    """The RGB uint8 image of ``jpeg_base64`` text; ``where`` names it in errors."""
+    try:
+        data = np.frombuffer(base64.b64decode(text, validate=True), np.uint8)
+    except ValueError as err:
+        raise ValueError(f"{where}: expected base64 JPEG text ({err})") from None
+    image = cv2.imdecode(data, cv2.IMREAD_COLOR)
+    if image is None:
+        raise ValueError(f"{where}: expected base64 JPEG text, got bytes that are not a JPEG")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
