@@ -14,6 +14,7 @@ SUBCOMMANDS: list[str] = [
     "microhook.robot.cli",
     "microhook.data.cli",
     "microhook.evaluate.cli",
+    "microhook.evaluate.view",
     "microhook.reproduce",
     "microhook.bench",
 ]

@@ -100,6 +100,7 @@ def _trajectory_plot(fig: Any, row: dict[str, Any], path: Path) -> None:
     t = np.arange(len(tip)) * period
     fig.clf()
     plane, depth = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1, 1.6]})
+    fig.subplots_adjust(left=0.08, right=0.99, bottom=0.16, top=0.9, wspace=0.22)
     plane.plot(tip[:, 0], tip[:, 1], color="tab:blue", lw=1, label="tip")
     plane.plot(*tip[0, :2], "o", color="tab:blue", ms=4)
     depth.plot(t, tip[:, 2], color="tab:blue", lw=1, label="tip")
@@ -128,11 +129,12 @@ def _trajectory_plot(fig: Any, row: dict[str, Any], path: Path) -> None:
     depth.set_xlabel("time (s)", fontsize=7)
     depth.set_ylabel("C-Z, deeper down (um)", fontsize=7)
     depth.set_title("depth over time", fontsize=8)
-    depth.legend(fontsize=6, loc="best")
+    # Fixed places: "best" legends and tight boxes cost a draw each, 250 times.
+    depth.legend(fontsize=6, loc="upper right")
     for ax in (plane, depth):
         ax.tick_params(labelsize=6)
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=PLOT_DPI, bbox_inches="tight")
+        fig.savefig(tmp, format="png", dpi=PLOT_DPI)
 
 
 def _attention_still(row: dict[str, Any], where: str) -> bytes:

@@ -107,6 +107,8 @@ class RolloutResult:
     """Policy outputs, when recorded (attention maps for figures)."""
     infos: list[dict[str, Any]] = field(default_factory=list)
     """Ground truth of the frame each policy call saw, when calls are recorded."""
+    R_CR: np.ndarray = field(default_factory=lambda: np.eye(3))
+    """The scene's rotation from {R} to {C}."""
     loop_C: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     """(T+1, 3) loop centre in {C}, um (it moves when the needle drags the FME)."""
     contact: list[bool] = field(default_factory=list)
@@ -233,6 +235,7 @@ class _Episode:
         result.time_s = self.info["time_s"]
         result.positions_R = positions_R
         result.positions_C = positions_R @ self.env.R_CR.T
+        result.R_CR = self.env.R_CR.copy()
         result.loop_C = np.asarray(self.loops) @ self.env.R_CR.T
         result.last_frame = self.image
         kept = result.attention

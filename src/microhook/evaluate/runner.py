@@ -153,7 +153,7 @@ def rollout_row(result: RolloutResult, video_dir: str | None) -> dict[str, Any]:
             {
                 "cycle": shot.cycle,
                 "frame_jpeg": jpeg_base64(shot.frame),
-                "map": np.round(shot.attention, 3).tolist(),
+                "map": np.round(shot.attention, 2).tolist(),
             }
             for shot in result.attention
         ]
