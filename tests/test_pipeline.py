@@ -63,6 +63,8 @@ def test_reproduce_tiny_end_to_end(tmp_path, demos):
     assert "Ours (MicroHookACT) (measured)" in report and "(paper)" in report
     for figure in ("trajectories_C.png", "aligned_endpoints.png", "rollout_attention_progress.png"):
         assert (out / "figures" / figure).stat().st_size > 10_000
+    page = (out / "report.html").read_text()  # Table I and both methods' 5 rollouts
+    assert "Ours (MicroHookACT) (paper)" in page and page.count('<tr class="rollout"') == 10
     # A finished stage is not redone: a second run only reports that.
     assert main(args) == 0
     assert (out / "stages" / "train.done").exists()

@@ -1,5 +1,6 @@
 """The report stage: measured tables and figures from the runs and rollout results of a
-``microhook reproduce`` directory, written as ``report.md``, ``results.json`` and PNGs.
+``microhook reproduce`` directory, written as ``report.md``, ``results.json``, PNGs and
+the web page ``report.html`` (Table I and every rollout: ``report_html``).
 
 Table II (attention recall and focality) uses frames from closed-loop MicroHookACT
 rollouts on which the tip is clear (inside the depth of field), the simulator's boxes of
@@ -30,6 +31,7 @@ from microhook.evaluate.figures import (
     trajectories_figure,
 )
 from microhook.evaluate.metrics import TABLE_TWO_FRAMES, attention_recall_focality, box_mask
+from microhook.evaluate.report_html import Evaluation, write_html_report
 from microhook.evaluate.rollout import RolloutConfig, rollout
 from microhook.evaluate.runner import ControllerSpec, summarise
 from microhook.files import read_json_record, write_json_atomic, write_text_atomic
@@ -130,7 +132,8 @@ def write_report(
     trained: list[str] | None = None,
     evaluated: dict[str, Path] | None = None,
 ) -> dict[str, Any]:
-    """Write report.md, results.json and the figures into ``out``; returns the summary.
+    """Write report.md, results.json, the figures and report.html into ``out``; returns
+    the summary.
     ``trained`` lists the runs of the training table (default: ``methods``);
     ``evaluated`` maps a method to the run its rollouts came from (default
     ``out/runs/<method>``)."""
@@ -141,12 +144,14 @@ def write_report(
     results_dir = out / "results"
     tables: dict[str, Any] = {}
     rollouts: dict[str, list[dict[str, Any]]] = {}
+    evaluations: list[Evaluation] = []
     for protocol in ("paper", "extended"):
         for name in [*methods, "expert"]:
             path = results_dir / f"{name}_{protocol}.json"
             if path.exists():
                 rows = json.loads(path.read_text())
                 tables[f"{name}/{protocol}"] = summarise(rows)
+                evaluations.append(Evaluation(name, protocol, rows, str(path)))
                 if protocol == "paper":
                     rollouts[name] = rows
     paper_tables = {m: tables[f"{m}/paper"] for m in [*methods, "expert"] if f"{m}/paper" in tables}
@@ -172,6 +177,7 @@ def write_report(
         record_calls=True,
     )
     rollout_figure(shown.frames, shown.calls, figures / "rollout_attention_progress.png")
+    write_html_report(out, evaluations, "MicroHook reproduction: Table I and every rollout")
 
     table_two = _table_two(out, args) if args.all_methods else None
     rounds = args.corrections
@@ -292,6 +298,8 @@ def write_report(
         "endpoints aligned (Fig. 3f)",
         "- `figures/rollout_attention_progress.png`: attention, ACGL features by PCA, "
         "progress and modulation weights over one Standard rollout (Fig. 6)",
+        "- `report.html` (open it from disk): Table I with Wilson intervals beside the "
+        "paper's, and every rollout with its last frame, trajectory plot and attention",
         "",
         "## Wall time per stage (s)",
         "",
@@ -306,7 +314,7 @@ def write_report(
         if seconds
     ]
     write_text_atomic(out / "report.md", "\n".join(lines) + "\n")
-    return {"report": "report.md", "results": "results.json"}
+    return {"report": "report.md", "results": "results.json", "page": "report.html"}
 
 
 def _cpus() -> int:
