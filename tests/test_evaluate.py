@@ -258,7 +258,8 @@ def test_evaluate_cli_runs_a_policy_with_the_executed_steps_it_is_given(
 
     def fake_evaluate(spec, protocol, config, **kwargs):
         seen.append((spec.run, spec.executed_steps))
-        return [{"setup": "standard", "success": True, "outcome": "success", "time_s": 9.0}]
+        row = {"setup": "standard", "seed": 100_000, "success": True, "outcome": "success"}
+        return [row | {"cycles": 60, "time_s": 9.0, "positions_C": [[0.0, 0.0, 0.0]] * 61}]
 
     monkeypatch.setattr(evaluate_cli, "evaluate", fake_evaluate)
     out = tmp_path / "eval"

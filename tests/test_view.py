@@ -39,8 +39,8 @@ def read_back(path):
     }
 
 
-def test_an_episode_is_recorded_cycle_by_cycle(tmp_path):
-    t = 6
+def small_episode(t: int = 6) -> Episode:
+    """A simulated episode of 6 cycles: threading and commands in {R} from cycle 3."""
     rng = np.random.default_rng(0)
     tip = np.cumsum(rng.normal(size=(t, 3)), axis=0)
     episode = Episode(
@@ -69,6 +69,13 @@ def test_an_episode_is_recorded_cycle_by_cycle(tmp_path):
             loop_pose="{}",
         ),
     )
+    return episode
+
+
+def test_an_episode_is_recorded_cycle_by_cycle(tmp_path):
+    t = 6
+    episode = small_episode(t)
+    tip = episode.gt.tip_R
     path = tmp_path / "episode_0003.h5"
     write_episode(path, episode)
     assert main(["view", str(path)]) == 0
@@ -81,6 +88,17 @@ def test_an_episode_is_recorded_cycle_by_cycle(tmp_path):
     np.testing.assert_allclose(recording["/command/R"]["Scalars:scalars"], episode.command[3:])
     np.testing.assert_allclose(recording["/world/tip"]["Points3D:positions"][-1], [tip[-1]])
     assert len(recording["/camera/boxes"]["Boxes2D:half_sizes"]) == t
+
+
+def test_a_real_recording_without_ground_truth_shows_the_stage_reading(tmp_path):
+    episode = small_episode()
+    episode.gt, episode.source = None, "teleop"
+    write_episode(tmp_path / "real.h5", episode)
+    assert main(["view", str(tmp_path / "real.h5"), "--out", str(tmp_path / "v.rrd")]) == 0
+    recording = read_back(tmp_path / "v.rrd")
+    tip = recording["/world/tip"]["Points3D:positions"]
+    np.testing.assert_allclose(tip[-1], [episode.position_R[-1]])
+    assert "/world/loop" not in recording and "/contact" not in recording
 
 
 @pytest.fixture(scope="module")

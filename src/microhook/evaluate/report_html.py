@@ -185,6 +185,7 @@ def _page_row(index: int, evaluation: Evaluation, row: dict[str, Any]) -> dict[s
 
 
 def _slug(text: str) -> str:
+    """``text`` as a safe file name: a run's or setup's name may hold any character."""
     return re.sub(r"[^A-Za-z0-9_-]+", "-", text)
 
 
@@ -212,7 +213,7 @@ def write_html_report(out: Path, evaluations: list[Evaluation], title: str) -> P
                 for i, row in enumerate(evaluation.rows):
                     where = f"{evaluation.source}: rollout {i}"
                     page = _page_row(len(rows), evaluation, row)
-                    name = f"{page['id']}_{_slug(evaluation.method)}_{row['setup']}_{row['seed']}"
+                    name = _slug(f"{page['id']}_{evaluation.method}_{row['setup']}_{row['seed']}")
                     if "thumbnail_jpeg" in row:
                         decode_jpeg_base64(
                             row["thumbnail_jpeg"], f"{where}: field 'thumbnail_jpeg'"

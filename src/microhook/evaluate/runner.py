@@ -31,6 +31,7 @@ from tqdm import tqdm
 from microhook.control import Controller
 from microhook.evaluate.metrics import wilson_interval
 from microhook.evaluate.rollout import RolloutConfig, RolloutResult, rollout, rollout_batch
+from microhook.evaluate.video import jpeg_base64, write_video
 from microhook.sim.config import BUILTIN_SETUPS
 from microhook.workers import context as workers_context
 from microhook.workers import pool as worker_pool
@@ -135,8 +136,6 @@ def rollout_row(result: RolloutResult, video_dir: str | None) -> dict[str, Any]:
     """A rollout as saved in ``rollouts.json``, its video written to ``video_dir`` when
     given (the row names the file). Stills travel in the row as base64 JPEG, so that a
     worker process or a Ray task returns them with the rest."""
-    from microhook.evaluate.video import jpeg_base64
-
     row = {
         **result.summary(),
         "positions_C": result.positions_C.tolist(),
@@ -158,8 +157,6 @@ def rollout_row(result: RolloutResult, video_dir: str | None) -> dict[str, Any]:
             for shot in result.attention
         ]
     if video_dir:
-        from microhook.evaluate.video import write_video
-
         setup, seed = result.setup, result.seed
         name = f"{setup}_{seed}.mp4"
         period = result.time_s / max(result.cycles, 1)

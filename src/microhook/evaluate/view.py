@@ -95,7 +95,7 @@ def _view(args: argparse.Namespace) -> int:
 def _recording(name: str, out: Path, tmp: Path, spawn: bool) -> Any:
     """A recording stream writing to ``tmp`` (and a spawned viewer)."""
     rr = _rerun()
-    rec = rr.RecordingStream("microhook", recording_id=name)
+    rec = rr.RecordingStream("microhook")
     if spawn:
         rec.spawn(connect=False)
         rec.set_sinks(rr.FileSink(str(tmp)), rr.GrpcSink())
@@ -154,13 +154,17 @@ def view_episode(path: Path, out: Path, spawn: bool = False) -> None:
         rec.disconnect()
 
 
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: not JSON ({err})") from None
+
+
 def _load_rollout(path: Path, index: int) -> tuple[dict[str, Any], dict[str, Any]]:
     """Entry ``index`` of the rollouts file ``path`` and the summary.json beside it ({}
     when there is none)."""
-    try:
-        rows = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{path}: not JSON ({err})") from None
+    rows = _read_json(path)
     if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
         raise ValueError(
             f"{path}: expected a list of rollout objects, as microhook evaluate writes"
@@ -177,7 +181,9 @@ def _load_rollout(path: Path, index: int) -> tuple[dict[str, Any], dict[str, Any
                 f"got {row.get(name)!r}"
             )
     summary_path = path.with_name("summary.json")
-    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    summary = _read_json(summary_path) if summary_path.is_file() else {}
+    if not isinstance(summary, dict):
+        raise ValueError(f"{summary_path}: expected a JSON object, as microhook evaluate writes")
     return row, summary
 
 
