@@ -168,6 +168,7 @@ def test_a_rollout_keeps_a_few_attention_maps_spread_over_it_and_the_switch_to_t
     assert len(result.contact) == 61 and len(result.commands_C) == 60
 
 
+@pytest.mark.slow  # 21 s on the shared 2-core machine: five expert rollouts
 def test_evaluate_writes_the_page_with_thumbnails_threading_and_rim_contact(tmp_path):
     """The scripted expert hooks Standard's first seed in about 100 cycles."""
     from microhook.cli import main
