@@ -1,6 +1,8 @@
 """Evaluator: outcome detection on scripted controllers, metrics, Wilson intervals, Fisher's
 exact test."""
 
+from dataclasses import dataclass
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -16,9 +18,12 @@ from microhook.evaluate.metrics import (
     fisher_exact_p,
     wilson_interval,
 )
+from microhook.evaluate.report import attention_metrics
 from microhook.evaluate.rollout import PREMATURE_STOP, RolloutConfig, rollout
 from microhook.evaluate.runner import protocol_jobs, summarise
+from microhook.sim.config import load_setup
 from microhook.sim.contact import OUT_OF_VIEW, SUCCESS
+from microhook.sim.optics import depth_of_field_um
 
 
 class Scripted(Controller):
@@ -134,6 +139,40 @@ def test_attention_metrics_on_hand_made_maps():
     assert recall == 0.0 and focality == 0.0
     recall, focality = attention_recall_focality(np.ones((10, 10)), truth)
     assert recall == 1.0 and focality == pytest.approx(0.16)
+
+
+@dataclass
+class Attended(ChunkOutput):
+    attention: np.ndarray | None = None
+
+
+class DescendingWithAttention(Scripted):
+    """Descends along the optical axis at 60 um a cycle, so the tip passes through focus
+    on every rollout. On frames with the tip in focus it attends to the tip's and the
+    loop's boxes plus as many pixels outside them (recall 1, focality 1/2); on the
+    others to nothing (recall and focality 0)."""
+
+    def __init__(self) -> None:
+        super().__init__(np.cumsum(np.tile([0.0, 0.0, 60.0], (10, 1)), axis=0))
+        self.half_dof = depth_of_field_um(load_setup("standard").optics) / 2.0
+
+    def predict_action_chunks(self, observations, rollouts):
+        outputs = []
+        for observation in observations:
+            info = observation["info"]
+            attention = np.zeros((384, 384))
+            if abs(info["tip_defocus_um"]) < self.half_dof:
+                truth = box_mask((384, 384), [info["tip_box"], info["loop_box"]])
+                outside = np.flatnonzero(~truth)[: truth.sum()]
+                attention[truth] = 1.0
+                attention.flat[outside] = 1.0
+            outputs.append(Attended(self.chunk, attention))
+        return outputs
+
+
+def test_attention_metrics_average_the_clear_tip_frames_of_closed_loop_rollouts():
+    metrics = attention_metrics(DescendingWithAttention(), frames=6, max_cycles=60)
+    assert metrics == {"recall": 1.0, "focality": 0.5, "frames": 6}
 
 
 def test_protocols_and_summary():

@@ -18,6 +18,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from microhook.control import Controller
 from microhook.data.episode import episode_paths, read_episode
 from microhook.evaluate.figures import (
     PAPER_TABLE_II,
@@ -38,18 +39,16 @@ from microhook.sim.optics import depth_of_field_um
 
 
 def attention_metrics(
-    run: Path,
+    controller: Controller,
     frames: int = TABLE_TWO_FRAMES,
     first_seed: int = 200_000,
     max_cycles: int | None = None,
     setup: str = "standard",
-    checkpoint: str = "best",
 ) -> dict[str, Any]:
-    """Mean recall/focality over ``frames`` clear-tip frames of closed-loop rollouts
-    (at most 40 rollouts, and no more than ``frames``, of at most ``max_cycles`` cycles)
-    on ``setup`` (Table II: the Standard one; another shows what a domain shift does to
-    the attention)."""
-    controller = ControllerSpec("policy", str(run), checkpoint).build()
+    """Mean recall/focality of ``controller``'s attention (its calls' ``attention``) over
+    ``frames`` clear-tip frames of closed-loop rollouts (at most 40 rollouts, and no more
+    than ``frames``, of at most ``max_cycles`` cycles) on ``setup`` (Table II: the
+    Standard one; another shows what a domain shift does to the attention)."""
     half_dof = depth_of_field_um(load_setup(setup).optics) / 2.0
     recalls, focalities = [], []
     seed = first_seed
@@ -96,17 +95,21 @@ class ReportOptions:
     """Clear-tip frames each Table II row averages."""
 
 
+def _best(run: Path) -> Controller:
+    return ControllerSpec("policy", str(run), "best").build()
+
+
 def _table_two(out: Path, args: ReportOptions) -> dict[str, Any]:
     rows: dict[str, Any] = {}
     vit = out / "runs" / "microhookact"
     rows["DINOv2 ViT-S/14 (frozen; the cpu preset's ViT)"] = {
-        **attention_metrics(vit, args.table_two_frames, max_cycles=args.max_cycles),
+        **attention_metrics(_best(vit), args.table_two_frames, max_cycles=args.max_cycles),
         "paper": PAPER_TABLE_II["DINOv3-ViT (frozen)"],
     }
     cnn = out / "runs" / "microhookact_cnn"
     if cnn.exists():
         rows["EfficientNet-Lite0 (frozen; the cpu preset's CNN)"] = {
-            **attention_metrics(cnn, args.table_two_frames, max_cycles=args.max_cycles),
+            **attention_metrics(_best(cnn), args.table_two_frames, max_cycles=args.max_cycles),
             "paper": PAPER_TABLE_II["ResNet-18 (frozen)"],
         }
     for name in ("ResNet-18 (learnable)", "DINOv3-ViT (learnable)"):
