@@ -11,7 +11,7 @@ from scipy.stats import fisher_exact
 
 from microhook.control import ChunkOutput, Controller
 from microhook.demo.expert import ExpertController
-from microhook.evaluate.figures import comparison_markdown, comparisons
+from microhook.evaluate.figures import comparison_markdown, comparisons, table_one_markdown
 from microhook.evaluate.metrics import (
     attention_recall_focality,
     box_mask,
@@ -126,6 +126,40 @@ def test_comparisons_put_each_method_against_microhookact():
     assert "| HLF | 1/4 | 3/4 | +50.0 | 0.486 |" in text
     assert "| Scripted expert (reference) | 4/4 | 3/4 | -25.0 |" in text
     assert comparisons({"hlf": table(1, 4)}) == {}
+
+
+def test_table_one_markdown_rows_from_hand_made_tables():
+    def row(successes, rollouts, interval=(0.0, 1.0)):
+        return {"successes": successes, "rollouts": rollouts, "wilson95": list(interval)}
+
+    tables = {
+        "microact3d": {
+            "standard": row(7, 10),
+            "hard_position": row(1, 5),
+            "new_background": row(2, 5),
+            "new_angle": row(3, 5),
+            "new_fme": row(4, 5),
+            "overall": {**row(17, 30, (0.39, 0.73)), "mean_time_s": 14.84},
+        },
+        "expert": {  # no paper row; a setup not run and no success
+            "standard": row(0, 10),
+            "overall": {**row(0, 10), "mean_time_s": None},
+        },
+    }
+    assert table_one_markdown(tables).splitlines() == [
+        "| Method | Standard | Hard Position | New Background | New Angle | New FME | Overall "
+        "| Time (s) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| MicroACT-3D (measured) | 7/10 | 1/5 | 2/5 | 3/5 | 4/5 | 17/30 | 14.8 |",
+        "| MicroACT-3D (paper) | 8/10 | 1/5 | 0/5 | 2/5 | 4/5 | 15/30 | 16.1 |",
+        "| Scripted expert (reference) (measured) | 0/10 | – | – | – | – | 0/10 | – |",
+    ]
+    with_intervals = table_one_markdown(tables, intervals=True).splitlines()
+    assert with_intervals[2] == (
+        "| MicroACT-3D (measured) | 7/10 [0.00, 1.00] | 1/5 [0.00, 1.00] | 2/5 [0.00, 1.00] "
+        "| 3/5 [0.00, 1.00] | 4/5 [0.00, 1.00] | 17/30 [0.39, 0.73] | 14.8 |"
+    )
+    assert len(with_intervals) == 4  # no paper rows beside intervals
 
 
 def test_attention_metrics_on_hand_made_maps():
