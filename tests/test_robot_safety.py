@@ -2,6 +2,8 @@
 stage sees it, stops the stage, and names itself in the reason; teleoperation and
 calibration on a rig file move through it too."""
 
+import collections
+import dataclasses
 import json
 import os
 import pty
@@ -9,7 +11,7 @@ import pty
 import numpy as np
 import pytest
 import yaml
-from hypothesis import given, settings
+from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
 from microhook.cli import main
@@ -152,28 +154,63 @@ def test_a_stage_timeout_stops_the_stage_and_names_the_device():
     assert stage.stops == 1
 
 
-@settings(max_examples=200, deadline=None)
-@given(
-    st.lists(
-        st.tuples(*[st.floats(allow_nan=True, allow_infinity=True, width=32)] * 3),
-        min_size=1,
-        max_size=30,
-    )
-)
-def test_whatever_is_commanded_the_stage_stays_inside(commands):
-    guard, stage = guarded()
-    for command in commands:
-        try:
-            guard.move_relative(np.array(command, dtype=np.float64))
-        except SafetyStop:
-            break
-    position = START.copy()
-    for delta in stage.received:
-        assert np.isfinite(delta).all() and (np.abs(delta) <= 25.0).all()
-        position = position + delta
-        assert (np.abs(position[:2] - START[:2]) <= 100.0).all()
-        assert -50.0 <= position[2] - START[2] <= 300.0
-        assert position[2] - LOOP_PLANE <= 150.0
+# The box reaches R-Z 900, past the depth limit's 850: on +Z the depth limit stops first,
+# on X, Y and -Z the box.
+DEEP_BOX = dataclasses.replace(LIMITS, box_max_um=(100.0, 100.0, 400.0))
+# Often exactly 0 or the largest move, so that straight runs along one axis are common.
+IN_LIMIT = st.one_of(st.sampled_from([0.0, 25.0, -25.0]), st.floats(-25.0, 25.0, width=32))
+ANY = st.floats(allow_nan=True, allow_infinity=True, width=32)
+
+
+@st.composite
+def command_runs(draw):
+    """Runs of one in-limit move repeated (so that straight runs reach the box's edges and
+    the depth limit), and now and then any three floats (NaN, inf, too large)."""
+    commands = []
+    for _ in range(draw(st.integers(1, 4))):
+        if draw(st.integers(0, 4)) == 0:
+            commands.append(draw(st.tuples(ANY, ANY, ANY)))
+        else:
+            heading = draw(st.tuples(IN_LIMIT, IN_LIMIT, IN_LIMIT))
+            commands += [heading] * draw(st.integers(1, 40))
+    return commands
+
+
+def stop_kind(reason):
+    for kind in ("workspace box", "max_depth_past_loop_um", "max_move_um", "not finite"):
+        if kind in reason:
+            return kind
+    raise AssertionError(reason)
+
+
+def test_whatever_is_commanded_the_stage_stays_inside():
+    stops = collections.Counter()
+
+    @settings(max_examples=200, deadline=None, derandomize=True)
+    @given(command_runs())
+    def stays_inside(commands):
+        guard, stage = guarded(DEEP_BOX)
+        for command in commands:
+            try:
+                guard.move_relative(np.array(command, dtype=np.float64))
+            except SafetyStop as stop:
+                event(stop_kind(stop.reason))
+                stops[stop_kind(stop.reason)] += 1
+                break
+        # The envelope checks the stage's reading plus the move, and the 1 um stage
+        # rounds its reading: the position itself may pass a limit by half a um.
+        slack = stage.resolution_um / 2
+        position = START.copy()
+        for delta in stage.received:
+            assert np.isfinite(delta).all() and (np.abs(delta) <= 25.0).all()
+            position = position + delta
+            assert (np.abs(position[:2] - START[:2]) <= 100.0 + slack).all()
+            assert -50.0 - slack <= position[2] - START[2] <= 400.0 + slack
+            assert position[2] - LOOP_PLANE <= 150.0 + slack
+
+    stays_inside()
+    # The limits were reached, not only the per-command ones.
+    assert stops["workspace box"] >= 5 and stops["max_depth_past_loop_um"] >= 5, stops
 
 
 def test_the_keyboard_estop_reads_a_terminal_without_blocking():
