@@ -22,7 +22,7 @@ from microhook.evaluate.report import attention_metrics
 from microhook.evaluate.rollout import PREMATURE_STOP, RolloutConfig, rollout
 from microhook.evaluate.runner import protocol_jobs, summarise
 from microhook.sim.config import load_setup
-from microhook.sim.contact import OUT_OF_VIEW, SUCCESS
+from microhook.sim.contact import OUT_OF_VIEW, SUCCESS, TIME_LIMIT
 from microhook.sim.optics import depth_of_field_um
 
 
@@ -55,6 +55,20 @@ def test_premature_stop_is_detected():
     result = rollout(Still(), "standard", 5)
     assert result.outcome == PREMATURE_STOP and not result.success
     assert result.cycles == RolloutConfig().stop_cycles
+
+
+@pytest.mark.parametrize(
+    ("um_per_cycle", "stopped"),
+    # Over the 10-cycle window: 10 um moved, over the 2 um limit; 1 um, under it.
+    [(1.0, False), (0.1, True)],
+)
+def test_the_premature_stop_rule_at_a_slow_and_a_very_slow_crawl(um_per_cycle, stopped):
+    crawl = Scripted(np.cumsum(np.tile([um_per_cycle, 0.0, 0.0], (10, 1)), axis=0))
+    result = rollout(crawl, "standard", 5, RolloutConfig(max_cycles=30))
+    if stopped:
+        assert result.outcome == PREMATURE_STOP and result.cycles == 10
+    else:
+        assert result.outcome == TIME_LIMIT and result.cycles == 30
 
 
 def test_leaving_the_view_is_detected():
@@ -222,6 +236,15 @@ def test_protocols_and_summary():
     table = summarise(rows)
     assert table["overall"]["successes"] == 2 and table["overall"]["mean_time_s"] == 11.0
     assert table["standard"]["failures"] == {"fme_bent": 1}
+    # Rates and Wilson 95 % intervals, by hand: (p + z^2/2n -+ z sqrt(p(1-p)/n + z^2/4n^2))
+    # / (1 + z^2/n).
+    for name, rate, interval in (
+        ("overall", 2 / 3, (0.20766, 0.93851)),
+        ("standard", 1 / 2, (0.09453, 0.90547)),
+        ("new_fme", 1.0, (0.20655, 1.0)),
+    ):
+        assert table[name]["rate"] == pytest.approx(rate)
+        assert table[name]["wilson95"] == pytest.approx(interval, abs=1e-5)
 
 
 def test_evaluate_cli_writes_rollouts_summary_and_videos(tmp_path):

@@ -4,6 +4,7 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from microhook.policy.acgl import ACGL, centred_crop, modulation_weights
 from microhook.policy.act import ACT, kl_divergence
@@ -203,3 +204,46 @@ def test_hlf_moves_each_rollouts_stage_forward_only_and_trains_on_stage_labels()
     }
     with pytest.raises(ValueError, match="batch field 'stage'"):
         model(batch)
+
+
+def test_hlf_trains_each_stage_on_its_own_rows_and_the_selector_by_cross_entropy():
+    torch.manual_seed(0)
+    model = build_model(SMALL.replace(method="hlf"), in_channels=24, grid=(8, 8))
+    stage = torch.tensor([2, 0, 2, 1, 0, 2])
+    batch = {
+        "features": torch.randn(6, 24, 8, 8),
+        "actions": torch.randn(6, 10, 3),
+        "mask": torch.ones(6, 10, dtype=torch.bool),
+        "progress": torch.randn(6),
+        "stage": stage,
+    }
+    seen, losses = {}, {}
+    for s, policy in enumerate(model.stages):
+
+        def spy(sub, s=s, forward=policy.forward):
+            seen[s] = sub
+            losses[s], _ = forward(sub)
+            return losses[s], {}
+
+        policy.forward = spy
+    total, parts = model(batch)
+    for s, rows in ((0, [1, 4]), (1, [3]), (2, [0, 2, 5])):
+        for name, value in batch.items():
+            torch.testing.assert_close(seen[s][name], value[rows])
+    logits = model.selector(batch["features"])
+    ce = -torch.log_softmax(logits, dim=1)[torch.arange(6), stage].mean()
+    torch.testing.assert_close(ce, F.cross_entropy(logits, stage))
+    assert parts["selector_ce"] == pytest.approx(ce.item(), rel=1e-6)
+    # Each stage's loss weighs by its share of the batch.
+    expected = ce + (2 * losses[0] + losses[1] + 3 * losses[2]) / 6
+    torch.testing.assert_close(total, expected)
+
+
+def test_kl_divergence_matches_torch_distributions_on_random_inputs():
+    torch.manual_seed(0)
+    mu, logvar = torch.randn(5, 8), torch.randn(5, 8)
+    # Summed over the latent dimensions, averaged over the batch.
+    q = torch.distributions.Normal(mu, (0.5 * logvar).exp())
+    p = torch.distributions.Normal(torch.zeros(8), torch.ones(8))
+    expected = torch.distributions.kl_divergence(q, p).sum(dim=1).mean()
+    torch.testing.assert_close(kl_divergence(mu, logvar), expected)
