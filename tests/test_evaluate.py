@@ -11,14 +11,19 @@ from scipy.stats import fisher_exact
 
 from microhook.control import ChunkOutput, Controller
 from microhook.demo.expert import ExpertController
-from microhook.evaluate.figures import comparison_markdown, comparisons, table_one_markdown
+from microhook.evaluate.figures import (
+    comparison_markdown,
+    comparisons,
+    table_one_markdown,
+    table_two_markdown,
+)
 from microhook.evaluate.metrics import (
     attention_recall_focality,
     box_mask,
     fisher_exact_p,
     wilson_interval,
 )
-from microhook.evaluate.report import attention_metrics
+from microhook.evaluate.report import attention_metrics, table_two_rows
 from microhook.evaluate.rollout import PREMATURE_STOP, RolloutConfig, rollout
 from microhook.evaluate.runner import protocol_jobs, summarise
 from microhook.sim.config import load_setup
@@ -221,6 +226,51 @@ class DescendingWithAttention(Scripted):
 def test_attention_metrics_average_the_clear_tip_frames_of_closed_loop_rollouts():
     metrics = attention_metrics(DescendingWithAttention(), frames=6, max_cycles=60)
     assert metrics == {"recall": 1.0, "focality": 0.5, "frames": 6}
+
+
+def test_table_two_names_the_presets_backbones_and_says_why_a_row_was_not_run():
+    measured = {"recall": 0.9, "focality": 0.25, "frames": 50}
+    empty = {"recall": None, "focality": None, "frames": 0}
+    rows = table_two_rows("cpu", "cpu", measured, empty)
+    assert list(rows) == [
+        "DINOv2 ViT-S/14 (frozen; the cpu preset's ViT)",
+        "EfficientNet-Lite0 (frozen; the cpu preset's CNN)",
+        "ResNet-18 (learnable)",
+        "DINOv3-ViT (learnable)",
+        "ResNet-18 (frozen)",
+    ]
+    assert rows["EfficientNet-Lite0 (frozen; the cpu preset's CNN)"]["paper"] == (0.95, 0.21)
+    assert "this run had none" in rows["DINOv3-ViT (learnable)"]["note"]
+    assert (
+        "the cpu preset's CNN is EfficientNet-Lite0, frozen"
+        in (rows["ResNet-18 (learnable)"]["note"])
+    )
+    text = table_two_markdown(rows).splitlines()
+    assert (
+        text[2]
+        == "| DINOv2 ViT-S/14 (frozen; the cpu preset's ViT) | 0.90 | 0.25 | 50 | 0.97 / 0.35 |"
+    )
+    # Run, but no frame had the tip in focus: not "not run".
+    assert text[3] == (
+        "| EfficientNet-Lite0 (frozen; the cpu preset's CNN) | no clear-tip frame | – | 0 "
+        "| 0.95 / 0.21 |"
+    )
+    assert text[4] == "| ResNet-18 (learnable) | not run | not run | – | 0.99 / 0.21 |"
+
+    rows = table_two_rows("paper", "cuda", measured, measured)
+    assert list(rows) == [
+        "DINOv3 ViT-B/16 (frozen; the paper preset's ViT)",
+        "ResNet-18 (learnable; the paper preset's CNN)",
+        "DINOv3-ViT (learnable)",
+        "ResNet-18 (frozen)",
+    ]
+    assert rows["ResNet-18 (learnable; the paper preset's CNN)"]["paper"] == (0.99, 0.21)
+    notes = " ".join(row.get("note", "") for row in rows.values())
+    assert "GPU" not in notes and "cpu preset" not in notes
+    assert (
+        "this run had none"
+        in table_two_rows("paper", "cpu", measured)["DINOv3-ViT (learnable)"]["note"]
+    )
 
 
 def test_protocols_and_summary():

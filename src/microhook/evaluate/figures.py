@@ -127,7 +127,8 @@ def comparison_markdown(rows: dict[str, dict[str, Any]], reference: str = "micro
 
 
 def table_two_markdown(rows: dict[str, Any]) -> str:
-    """Measured attention recall/focality (or the reason a row was not run)."""
+    """Measured attention recall/focality, or the reason a row has none: not run (its
+    note says why), or run without a clear-tip frame (the tip never came into focus)."""
     lines = [
         "| Backbone | Recall | Focality | Frames | Paper row |",
         "| --- | --- | --- | --- | --- |",
@@ -135,8 +136,10 @@ def table_two_markdown(rows: dict[str, Any]) -> str:
     for name, row in rows.items():
         paper = row.get("paper")
         paper_cell = f"{paper[0]:.2f} / {paper[1]:.2f}" if paper else "–"
-        if row.get("recall") is None:
+        if "frames" not in row:
             lines.append(f"| {name} | not run | not run | – | {paper_cell} |")
+        elif row["frames"] == 0:
+            lines.append(f"| {name} | no clear-tip frame | – | 0 | {paper_cell} |")
         else:
             measured = f"{row['recall']:.2f} | {row['focality']:.2f} | {row['frames']}"
             lines.append(f"| {name} | {measured} | {paper_cell} |")

@@ -20,6 +20,7 @@ import numpy as np
 
 from microhook.control import Controller
 from microhook.data.episode import episode_paths, read_episode
+from microhook.devices import resolve_device
 from microhook.evaluate.figures import (
     PAPER_TABLE_II,
     aligned_endpoints_figure,
@@ -34,6 +35,7 @@ from microhook.evaluate.metrics import TABLE_TWO_FRAMES, attention_recall_focali
 from microhook.evaluate.rollout import RolloutConfig, rollout
 from microhook.evaluate.runner import ControllerSpec, summarise
 from microhook.files import read_json_record, write_json_atomic, write_text_atomic
+from microhook.policy.configuration_microhook import CNN_BACKBONE, preset
 from microhook.sim.config import load_setup
 from microhook.sim.optics import depth_of_field_um
 
@@ -99,31 +101,83 @@ def _best(run: Path) -> Controller:
     return ControllerSpec("policy", str(run), "best").build()
 
 
-def _table_two(out: Path, args: ReportOptions) -> dict[str, Any]:
+BACKBONE_TITLES = {
+    "dinov2_vits14": "DINOv2 ViT-S/14",
+    "dinov3_vitb16": "DINOv3 ViT-B/16",
+    "efficientnet_lite0": "EfficientNet-Lite0",
+    "resnet18": "ResNet-18",
+}
+
+
+def table_two_rows(
+    preset_name: str,
+    device: str,
+    vit: dict[str, Any] | None,
+    cnn: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Table II's rows: the measured ``vit`` (MicroHookACT on the preset's ViT) and
+    ``cnn`` (on the preset's CNN), None where not trained, under their backbones' names,
+    each beside the paper row of its kind (frozen or learnable), then the paper rows of
+    backbones not run, with why. ``device`` is the type the trainings ran on (``cpu``,
+    ``cuda``)."""
+    configs = {
+        "ViT": (preset(preset_name), "DINOv3-ViT", "dinov3_vitb16", vit),
+        "CNN": (
+            preset(preset_name).replace(**CNN_BACKBONE[preset_name]),
+            "ResNet-18",
+            "resnet18",
+            cnn,
+        ),
+    }
     rows: dict[str, Any] = {}
-    vit = out / "runs" / "microhookact"
-    rows["DINOv2 ViT-S/14 (frozen; the cpu preset's ViT)"] = {
-        **attention_metrics(_best(vit), args.table_two_frames, max_cycles=args.max_cycles),
-        "paper": PAPER_TABLE_II["DINOv3-ViT (frozen)"],
+    covered = set()
+    for role, (config, paper_name, paper_backbone, metrics) in configs.items():
+        if metrics is None:
+            continue
+        kind = "learnable" if config.learnable_backbone else "frozen"
+        name = f"{BACKBONE_TITLES[config.backbone]} ({kind}; the {preset_name} preset's {role})"
+        rows[name] = {**metrics, "paper": PAPER_TABLE_II[f"{paper_name} ({kind})"]}
+        if config.backbone == paper_backbone:
+            covered.add(f"{paper_name} ({kind})")
+    no_gpu = (
+        "; training a backbone end to end needs a GPU, and this run had none"
+        if device != "cuda"
+        else ""
+    )
+    cnn_config = configs["CNN"][0]
+    cnn_title = BACKBONE_TITLES[cnn_config.backbone]
+    if cnn_config.learnable_backbone:
+        learnable_cnn = f"not run: no run on the {preset_name} preset's CNN ({cnn_title})"
+    else:
+        learnable_cnn = (
+            f"not run: the {preset_name} preset's CNN is {cnn_title}, frozen; the paper "
+            "preset's is ResNet-18, learnable (backbone_weights=PATH)" + no_gpu
+        )
+    notes = {
+        "ResNet-18 (learnable)": learnable_cnn,
+        "DINOv3-ViT (learnable)": "not run: `microhook reproduce` trains the ViT frozen "
+        "(`microhook train --set learnable_backbone=true` trains it end to end)" + no_gpu,
+        "ResNet-18 (frozen)": "not run: no package ships ImageNet ResNet-18 weights (a "
+        "local file: backbone=resnet18, backbone_weights=PATH)",
     }
-    cnn = out / "runs" / "microhookact_cnn"
-    if cnn.exists():
-        rows["EfficientNet-Lite0 (frozen; the cpu preset's CNN)"] = {
-            **attention_metrics(_best(cnn), args.table_two_frames, max_cycles=args.max_cycles),
-            "paper": PAPER_TABLE_II["ResNet-18 (frozen)"],
-        }
-    for name in ("ResNet-18 (learnable)", "DINOv3-ViT (learnable)"):
-        rows[name] = {
-            "paper": PAPER_TABLE_II[name],
-            "note": "not run: training a backbone end to end needs a GPU (no device was "
-            "available to this run); set learnable_backbone=true with the paper preset",
-        }
-    rows["ResNet-18 (frozen)"] = {
-        "paper": PAPER_TABLE_II["ResNet-18 (frozen)"],
-        "note": "not run: no package ships ImageNet ResNet-18 weights; give a local file "
-        "with backbone_weights=PATH",
-    }
+    for name, note in notes.items():
+        if name not in covered:
+            rows[name] = {"paper": PAPER_TABLE_II[name], "note": note}
     return rows
+
+
+def _table_two(out: Path, args: ReportOptions) -> dict[str, Any]:
+    def measured(method: str) -> dict[str, Any] | None:
+        run = out / "runs" / method
+        if not run.exists():
+            return None
+        return attention_metrics(_best(run), args.table_two_frames, max_cycles=args.max_cycles)
+
+    # The trainings ran where ``train``'s default device (auto) put them.
+    device = resolve_device("auto").type
+    return table_two_rows(
+        args.preset, device, measured("microhookact"), measured("microhookact_cnn")
+    )
 
 
 def write_report(
