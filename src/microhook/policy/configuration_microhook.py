@@ -24,7 +24,9 @@ class PolicyConfig:
 
     method: Method = "microhookact"
     """microhookact; microhookact_noadapt (no progress modulation); dinov3act (ACT on the
-    raw frozen ViT tokens); microact3d (ACT on a ResNet-18 map); hlf (one ACT per stage)."""
+    raw frozen ViT tokens); microact3d (ACT on the preset's CNN map, ``CNN_BACKBONE``:
+    ResNet-18 in the paper preset, EfficientNet-Lite0 in the cpu preset); hlf (one ACT
+    per stage)."""
     preset: str = "cpu"
     """Name of the preset this config came from (informational)."""
 
@@ -246,8 +248,9 @@ PRESET_DIFFERENCES = {
     "attention dropout": "paper: 0.1 (ACT's default); cpu: 0, because sampling a mask "
     "over every query-key pair costs more on a CPU than the attention itself (the "
     "residual and feed-forward dropout of 0.1 stay)",
-    "schedule": "paper: lr 1e-5, 100 epochs, no feature cache; cpu: lr 1e-4, 14 epochs, "
-    "one cached augmented copy per frame besides the clean one",
+    "schedule": "paper: lr 1e-5, 100 epochs, two cached augmented copies per frame besides "
+    "the clean one (the paper augments online: --no-feature-cache); cpu: lr 1e-4, 14 "
+    "epochs, one cached augmented copy",
     "crop centre": "paper: the attention map's centroid; cpu: its peak cell (on the "
     "coarse 16x16 map the centroid of an attention spread along the needle lies on its "
     "body, docs/policy.md)",

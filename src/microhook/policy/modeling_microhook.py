@@ -5,9 +5,9 @@ Every method is "visual module -> ACT" with the same ACT configuration (paper II
 * ``microhookact``: 1x1 projection to D -> object attention -> F = H * A -> ACGL tokens
   (64 global + 121 local) -> modulated by the predicted progress (eq. 7-8);
 * ``microhookact_noadapt``: the same tokens concatenated without modulation;
-* ``dinov3act`` / ``microact3d``: the raw feature map (frozen ViT or ResNet-18),
-  projected to D, average-pooled to at most ``max_raw_tokens`` and given a 2D position
-  embedding;
+* ``dinov3act`` / ``microact3d``: the raw feature map (the frozen ViT, or the preset's
+  CNN: ResNet-18 in the paper preset, EfficientNet-Lite0 in the cpu preset), projected
+  to D, average-pooled to at most ``max_raw_tokens`` and given a 2D position embedding;
 * ``hlf``: three such raw-feature ACT policies (coarse alignment, fine alignment,
   threading) trained on the stage-split data, and a stage selector.
 
