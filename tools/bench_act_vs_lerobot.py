@@ -141,7 +141,14 @@ def ours_train_step(backbone: Any, model: Any, extra: Any, batch: dict[str, Any]
     backbone.train()
     model.train()
     features = backbone(batch["frames_uint8"])
-    loss, _ = model.loss(features, batch["actions"], batch["mask"], batch["progress"])
+    loss, _ = model(
+        {
+            "features": features,
+            "actions": batch["actions"],
+            "mask": batch["mask"],
+            "progress": batch["progress"],
+        }
+    )
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     torch.nn.utils.clip_grad_norm_(params, GRAD_CLIP)
