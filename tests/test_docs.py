@@ -1,5 +1,6 @@
 """The user docs: every relative link and path they cite resolves, each measured run is
-complete and small, and the README and user docs carry no numbered session history."""
+complete and small, and the README and user docs carry no work history, in their text or
+file names."""
 
 import re
 from pathlib import Path
@@ -68,18 +69,42 @@ def test_readme_links_nothing_outside_the_repository() -> None:
     assert not outside and "../shared" not in (ROOT / "README.md").read_text()
 
 
-def test_no_numbered_session_history_outside_the_research_log() -> None:
-    pages = [ROOT / "README.md", *sorted(DOCS.rglob("*")), *sorted(RESULTS.rglob("*"))]
-    numbered = re.compile(r"\bsession\s+[0-9]", re.IGNORECASE)
+# Work-history labels: numbered sessions ("session 12", session_3, session8, Session-2),
+# "this session", "another helper's", numbered runs ("run 2", run2.json; not "run 3/30").
+# A `git show SHA:PATH` names a path as it was in history, so it may keep its old name.
+HISTORY = re.compile(
+    r"\bsessions?[\s_-]*[0-9]|(this|that) session|another helper|helper's"
+    r"|(?-i:\brun[\s_-]?[0-9]\b(?!/))",
+    re.IGNORECASE,
+)
+GIT_SHOW = re.compile(r"git show [0-9a-f]{7,40}:\S+")
+# Cited by docs/demonstrations.md, which another branch is rewriting: rename it there.
+RENAMED_ELSEWHERE = (
+    "docs/results/2026-12-13-microhookact-failure-diagnosis/diagnostics/creep_onset_session8.txt"
+)
+
+
+def test_no_work_history_outside_the_research_log() -> None:
+    pages = [ROOT / "README.md", *sorted(DOCS.rglob("*"))]
     hits = [
         p.relative_to(ROOT).as_posix()
         for p in set(pages)
         if p.is_file()
         and p.name != "research.md"
         and p.suffix in {".md", ".json", ".txt"}
-        and numbered.search(p.read_text())
+        and HISTORY.search(GIT_SHOW.sub("", p.read_text()).replace(RENAMED_ELSEWHERE, ""))
     ]
-    assert not hits, f"numbered session history outside docs/research.md: {sorted(hits)}"
+    assert not hits, f"work history outside docs/research.md: {sorted(hits)}"
+
+
+def test_no_work_history_in_file_names() -> None:
+    named = [
+        path
+        for p in DOCS.rglob("*")
+        if HISTORY.search(p.name.replace("_", " "))
+        and (path := p.relative_to(ROOT).as_posix()) != RENAMED_ELSEWHERE
+    ]
+    assert not named, f"work-history labels in file names: {sorted(named)}"
 
 
 RUNS = sorted(p for p in RESULTS.iterdir() if p.is_dir())
