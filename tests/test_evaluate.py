@@ -1,6 +1,8 @@
 """Evaluator: outcome detection on scripted controllers, metrics, Wilson intervals, Fisher's
 exact test."""
 
+from dataclasses import dataclass
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -9,16 +11,24 @@ from scipy.stats import fisher_exact
 
 from microhook.control import ChunkOutput, Controller
 from microhook.demo.expert import ExpertController
-from microhook.evaluate.figures import comparison_markdown, comparisons
+from microhook.evaluate.figures import (
+    comparison_markdown,
+    comparisons,
+    table_one_markdown,
+    table_two_markdown,
+)
 from microhook.evaluate.metrics import (
     attention_recall_focality,
     box_mask,
     fisher_exact_p,
     wilson_interval,
 )
+from microhook.evaluate.report import attention_metrics, table_two_rows
 from microhook.evaluate.rollout import PREMATURE_STOP, RolloutConfig, rollout
 from microhook.evaluate.runner import protocol_jobs, summarise
-from microhook.sim.contact import OUT_OF_VIEW, SUCCESS
+from microhook.sim.config import load_setup
+from microhook.sim.contact import OUT_OF_VIEW, SUCCESS, TIME_LIMIT
+from microhook.sim.optics import depth_of_field_um
 
 
 class Scripted(Controller):
@@ -50,6 +60,20 @@ def test_premature_stop_is_detected():
     result = rollout(Still(), "standard", 5)
     assert result.outcome == PREMATURE_STOP and not result.success
     assert result.cycles == RolloutConfig().stop_cycles
+
+
+@pytest.mark.parametrize(
+    ("um_per_cycle", "stopped"),
+    # Over the 10-cycle window: 10 um moved, over the 2 um limit; 1 um, under it.
+    [(1.0, False), (0.1, True)],
+)
+def test_the_premature_stop_rule_at_a_slow_and_a_very_slow_crawl(um_per_cycle, stopped):
+    crawl = Scripted(np.cumsum(np.tile([um_per_cycle, 0.0, 0.0], (10, 1)), axis=0))
+    result = rollout(crawl, "standard", 5, RolloutConfig(max_cycles=30))
+    if stopped:
+        assert result.outcome == PREMATURE_STOP and result.cycles == 10
+    else:
+        assert result.outcome == TIME_LIMIT and result.cycles == 30
 
 
 def test_leaving_the_view_is_detected():
@@ -123,6 +147,40 @@ def test_comparisons_put_each_method_against_microhookact():
     assert comparisons({"hlf": table(1, 4)}) == {}
 
 
+def test_table_one_markdown_rows_from_hand_made_tables():
+    def row(successes, rollouts, interval=(0.0, 1.0)):
+        return {"successes": successes, "rollouts": rollouts, "wilson95": list(interval)}
+
+    tables = {
+        "microact3d": {
+            "standard": row(7, 10),
+            "hard_position": row(1, 5),
+            "new_background": row(2, 5),
+            "new_angle": row(3, 5),
+            "new_fme": row(4, 5),
+            "overall": {**row(17, 30, (0.39, 0.73)), "mean_time_s": 14.84},
+        },
+        "expert": {  # no paper row; a setup not run and no success
+            "standard": row(0, 10),
+            "overall": {**row(0, 10), "mean_time_s": None},
+        },
+    }
+    assert table_one_markdown(tables).splitlines() == [
+        "| Method | Standard | Hard Position | New Background | New Angle | New FME | Overall "
+        "| Time (s) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| MicroACT-3D (measured) | 7/10 | 1/5 | 2/5 | 3/5 | 4/5 | 17/30 | 14.8 |",
+        "| MicroACT-3D (paper) | 8/10 | 1/5 | 0/5 | 2/5 | 4/5 | 15/30 | 16.1 |",
+        "| Scripted expert (reference) (measured) | 0/10 | – | – | – | – | 0/10 | – |",
+    ]
+    with_intervals = table_one_markdown(tables, intervals=True).splitlines()
+    assert with_intervals[2] == (
+        "| MicroACT-3D (measured) | 7/10 [0.00, 1.00] | 1/5 [0.00, 1.00] | 2/5 [0.00, 1.00] "
+        "| 3/5 [0.00, 1.00] | 4/5 [0.00, 1.00] | 17/30 [0.39, 0.73] | 14.8 |"
+    )
+    assert len(with_intervals) == 4  # no paper rows beside intervals
+
+
 def test_attention_metrics_on_hand_made_maps():
     truth = box_mask((10, 10), [np.array([0.0, 0.0, 4.0, 4.0])])  # 4x4 = 16 pixels
     assert truth.sum() == 16
@@ -134,6 +192,85 @@ def test_attention_metrics_on_hand_made_maps():
     assert recall == 0.0 and focality == 0.0
     recall, focality = attention_recall_focality(np.ones((10, 10)), truth)
     assert recall == 1.0 and focality == pytest.approx(0.16)
+
+
+@dataclass
+class Attended(ChunkOutput):
+    attention: np.ndarray | None = None
+
+
+class DescendingWithAttention(Scripted):
+    """Descends along the optical axis at 60 um a cycle, so the tip passes through focus
+    on every rollout. On frames with the tip in focus it attends to the tip's and the
+    loop's boxes plus as many pixels outside them (recall 1, focality 1/2); on the
+    others to nothing (recall and focality 0)."""
+
+    def __init__(self) -> None:
+        super().__init__(np.cumsum(np.tile([0.0, 0.0, 60.0], (10, 1)), axis=0))
+        self.half_dof = depth_of_field_um(load_setup("standard").optics) / 2.0
+
+    def predict_action_chunks(self, observations, rollouts):
+        outputs = []
+        for observation in observations:
+            info = observation["info"]
+            attention = np.zeros((384, 384))
+            if abs(info["tip_defocus_um"]) < self.half_dof:
+                truth = box_mask((384, 384), [info["tip_box"], info["loop_box"]])
+                outside = np.flatnonzero(~truth)[: truth.sum()]
+                attention[truth] = 1.0
+                attention.flat[outside] = 1.0
+            outputs.append(Attended(self.chunk, attention))
+        return outputs
+
+
+def test_attention_metrics_average_the_clear_tip_frames_of_closed_loop_rollouts():
+    metrics = attention_metrics(DescendingWithAttention(), frames=6, max_cycles=60)
+    assert metrics == {"recall": 1.0, "focality": 0.5, "frames": 6}
+
+
+def test_table_two_names_the_presets_backbones_and_says_why_a_row_was_not_run():
+    measured = {"recall": 0.9, "focality": 0.25, "frames": 50}
+    empty = {"recall": None, "focality": None, "frames": 0}
+    rows = table_two_rows("cpu", "cpu", measured, empty)
+    assert list(rows) == [
+        "DINOv2 ViT-S/14 (frozen; the cpu preset's ViT)",
+        "EfficientNet-Lite0 (frozen; the cpu preset's CNN)",
+        "ResNet-18 (learnable)",
+        "DINOv3-ViT (learnable)",
+        "ResNet-18 (frozen)",
+    ]
+    assert rows["EfficientNet-Lite0 (frozen; the cpu preset's CNN)"]["paper"] == (0.95, 0.21)
+    assert "this run had none" in rows["DINOv3-ViT (learnable)"]["note"]
+    assert (
+        "the cpu preset's CNN is EfficientNet-Lite0, frozen"
+        in (rows["ResNet-18 (learnable)"]["note"])
+    )
+    text = table_two_markdown(rows).splitlines()
+    assert (
+        text[2]
+        == "| DINOv2 ViT-S/14 (frozen; the cpu preset's ViT) | 0.90 | 0.25 | 50 | 0.97 / 0.35 |"
+    )
+    # Run, but no frame had the tip in focus: not "not run".
+    assert text[3] == (
+        "| EfficientNet-Lite0 (frozen; the cpu preset's CNN) | no clear-tip frame | – | 0 "
+        "| 0.95 / 0.21 |"
+    )
+    assert text[4] == "| ResNet-18 (learnable) | not run | not run | – | 0.99 / 0.21 |"
+
+    rows = table_two_rows("paper", "cuda", measured, measured)
+    assert list(rows) == [
+        "DINOv3 ViT-B/16 (frozen; the paper preset's ViT)",
+        "ResNet-18 (learnable; the paper preset's CNN)",
+        "DINOv3-ViT (learnable)",
+        "ResNet-18 (frozen)",
+    ]
+    assert rows["ResNet-18 (learnable; the paper preset's CNN)"]["paper"] == (0.99, 0.21)
+    notes = " ".join(row.get("note", "") for row in rows.values())
+    assert "GPU" not in notes and "cpu preset" not in notes
+    assert (
+        "this run had none"
+        in table_two_rows("paper", "cpu", measured)["DINOv3-ViT (learnable)"]["note"]
+    )
 
 
 def test_protocols_and_summary():
@@ -149,6 +286,15 @@ def test_protocols_and_summary():
     table = summarise(rows)
     assert table["overall"]["successes"] == 2 and table["overall"]["mean_time_s"] == 11.0
     assert table["standard"]["failures"] == {"fme_bent": 1}
+    # Rates and Wilson 95 % intervals, by hand: (p + z^2/2n -+ z sqrt(p(1-p)/n + z^2/4n^2))
+    # / (1 + z^2/n).
+    for name, rate, interval in (
+        ("overall", 2 / 3, (0.20766, 0.93851)),
+        ("standard", 1 / 2, (0.09453, 0.90547)),
+        ("new_fme", 1.0, (0.20655, 1.0)),
+    ):
+        assert table[name]["rate"] == pytest.approx(rate)
+        assert table[name]["wilson95"] == pytest.approx(interval, abs=1e-5)
 
 
 def test_evaluate_cli_writes_rollouts_summary_and_videos(tmp_path):
