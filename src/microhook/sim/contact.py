@@ -6,18 +6,20 @@ height of the rim above the needle's point and ``r(s)`` the needle's radius ther
 needle whose axis is inside the hole pushes the rim outwards by
 ``u = |d| + r(s) - R_hole`` when that is positive (the loop moves in the image).
 
-``contact_model: mechanics`` (the default, ``loop_mechanics.py``): the rim is held on the
-needle by Coulomb friction and carried down with it (drag ``w``) until the ribbon's
-vertical spring force overcomes friction, ``w = K u tan(alpha + phi)``; then it slides up
-the needle. The rim is solved for that quasi-static equilibrium after every 1 um of needle
-motion. A drag beyond ``bend_drag_um`` bends the FME with the needle (``fme_bent``), and so
-does a push from above on the ring or thread beyond it (``fme_pushed``).
+``contact_model: thresholds`` (every built-in setup's, through the ``calibrated``
+contact): up to ``slip_deflection_um`` the needle slides along the rim; above it the rim
+sticks and is dragged down (fully at ``stick_deflection_um``); a drag beyond
+``max_drag_um`` or a deflection beyond ``max_lateral_deflection_um`` bends the FME, a
+push from above beyond ``max_push_um`` pushes it. The four rim limits are scaled by
+``contact_tolerance``, the one parameter calibrated to the paper's operator (1.75; 1 is
+the ``strict`` contact; docs/simulator.md, "Calibration").
 
-``contact_model: thresholds`` (the ``strict`` overlay, sessions 1-16): up to
-``slip_deflection_um`` the needle slides along the rim; above it the rim sticks and is
-dragged down (fully at ``stick_deflection_um``); a drag beyond ``max_drag_um`` or a
-deflection beyond ``max_lateral_deflection_um`` bends the FME, a push from above beyond
-``max_push_um`` pushes it.
+``contact_model: mechanics`` (``loop_mechanics.py``): the rim is held on the needle by
+Coulomb friction and carried down with it (drag ``w``) until the ribbon's vertical spring
+force overcomes friction, ``w = K u tan(alpha + phi)``; then it slides up the needle. The
+rim is solved for that quasi-static equilibrium after every 1 um of needle motion. A drag
+beyond ``bend_drag_um`` bends the FME with the needle (``fme_bent``), and so does a push
+from above on the ring or thread beyond it (``fme_pushed``).
 
 Either way: an axis outside the electrode whose point is ``miss_depth_um`` below the loop
 has passed beside it (unidirectional hooking cannot recover: ``missed_loop``). Success:
