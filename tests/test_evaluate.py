@@ -420,3 +420,21 @@ def test_evaluate_cli_runs_a_policy_with_the_executed_steps_it_is_given(
         assert not (out / bad).exists()
     code = main(["evaluate", "expert", "--executed-steps", "2", "--out", str(out / "e")])
     assert code != 0 and "policies only" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_evaluate_cli_runs_on_a_named_contact_and_says_so(tmp_path):
+    import json
+
+    from microhook.cli import main
+
+    outcomes = {}
+    for contact in ("calibrated", "strict"):
+        out = tmp_path / contact
+        args = ["evaluate", "expert", "--per-setup", "1", "--workers", "1", "--out", str(out)]
+        assert main([*args, "--contact", contact]) == 0
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["contact"] == contact and summary["paired"] is False
+        outcomes[contact] = summary["table"]["overall"]["successes"]
+    # The person-like expert hooks on the calibrated contact and not on the strict one.
+    assert outcomes["calibrated"] >= 4 and outcomes["strict"] <= 1, outcomes

@@ -127,6 +127,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         "protocol": args.protocol,
         "needle": args.needle,
         "max_cycles": args.max_cycles,
+        "contact": args.contact,
+        "paired": args.paired,
         "executed_steps": EXPERT_EXECUTED_STEPS if spec.kind == "expert" else spec.executed_steps,
         **({"expert": to_dict(spec.expert)} if spec.expert else {}),
         "wall_time_s": seconds,

@@ -211,7 +211,10 @@ def replay(path: Path, index: int, run: str | None = None) -> tuple[dict[str, An
     row, summary = _load_rollout(path, index)
     spec = _spec(summary, run, path.with_name("summary.json"))
     config = RolloutConfig(
-        needle=summary.get("needle", "eval"), max_cycles=summary.get("max_cycles")
+        needle=summary.get("needle", "eval"),
+        max_cycles=summary.get("max_cycles"),
+        contact=summary.get("contact"),
+        paired=bool(summary.get("paired", False)),
     )
     controller = spec.build()
     result = rollout(
