@@ -129,6 +129,7 @@ class PipelineOptions:
             self.all_methods,
             self.corrections,
             self.table_two_frames,
+            self.contact,
         )
 
 

@@ -97,6 +97,8 @@ class ReportOptions:
     """Rounds of expert corrections per method."""
     table_two_frames: int = TABLE_TWO_FRAMES
     """Clear-tip frames each Table II row averages."""
+    contact: str | None = None
+    """The named contact the demonstrations and rollouts ran on (None: the setups')."""
 
 
 def _best(run: Path) -> Controller:
@@ -267,8 +269,9 @@ def write_report(
         "# MicroHook reproduction report",
         "",
         f"Preset `{args.preset}`; every number below was measured by `microhook reproduce` "
-        "in the simulator (the evaluation needle, fixed seeds); the paper's rows are quoted "
-        "for comparison only. The scripted expert is the demonstrator, evaluated as a "
+        f"in the simulator (the evaluation needle, fixed seeds, the "
+        f"`{args.contact or 'calibrated'}` contact, docs/simulator.md); the paper's rows are "
+        "quoted for comparison only. The scripted expert is the demonstrator, evaluated as a "
         "reference with the same protocol.",
     ]
     if rounds:
