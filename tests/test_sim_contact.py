@@ -230,3 +230,32 @@ def test_an_unknown_contact_model_is_refused_with_the_field_named():
     env = gymnasium.make("microhook/Hooking-v0", setup=setup)
     with pytest.raises(ValueError, match=r"fme\.contact_model.*'rubber'"):
         env.reset(seed=0)
+
+
+def _descend_until_outcome(offset_xy, needle="demo"):
+    """Straight down R's Z in 1 um steps from 100 um above the loop; the tip's depth below
+    the loop's rest mid-plane when the outcome is declared."""
+    env = gymnasium.make(
+        "microhook/Hooking-v0", needle=needle, action_frame="R", noise=False, images=False
+    )
+    env.reset(seed=1)
+    loop = env.unwrapped.scene.loop_center_R
+    env.reset(seed=1, options={"tip_R": loop + np.array([offset_xy[0], offset_xy[1], -100.0])})
+    for _ in range(400):
+        _, _, terminated, _, info = env.step(np.array([0.0, 0.0, 1.0]))
+        if terminated:
+            return info["outcome"], info["tip_R"][2] - loop[2]
+    raise AssertionError("no outcome")
+
+
+def test_success_is_declared_150_um_past_the_mid_plane_and_a_miss_100_um_below():
+    # The stage reads whole um, so each is declared at the first reading past its depth.
+    outcome, depth = _descend_until_outcome((0.0, 0.0))
+    assert outcome == SUCCESS and 150.0 <= depth < 151.0
+    # Beside the electrode (across the thread, well clear of the ring): 100 um below the
+    # loop's resting top face, half the 6 um thickness above its mid-plane.
+    env = gymnasium.make("microhook/Hooking-v0", noise=False)
+    env.reset(seed=1)
+    across = env.unwrapped.scene.frame_axes[1] * 150.0
+    outcome, depth = _descend_until_outcome((across[0], across[1]))
+    assert outcome == MISSED and 97.0 < depth <= 98.0
