@@ -10,7 +10,7 @@ from microhook.policy.acgl import ACGL, centred_crop, modulation_weights
 from microhook.policy.act import ACT, kl_divergence
 from microhook.policy.attention import ObjectAttention, attention_centroid, attention_peak
 from microhook.policy.configuration_microhook import PolicyConfig
-from microhook.policy.modeling_microhook import build_model
+from microhook.policy.modeling_microhook import MODELS, build_model
 
 SMALL = PolicyConfig(dim=32, heads=4, feedforward=64, latent_dim=8, dropout=0.0, local_size=5)
 
@@ -100,9 +100,7 @@ def test_act_shapes_and_kl():
     assert float(kl_divergence(torch.zeros(1, 8), torch.zeros(1, 8))) == 0.0
 
 
-@pytest.mark.parametrize(
-    "method", ["microhookact", "microhookact_noadapt", "dinov3act", "microact3d", "hlf"]
-)
+@pytest.mark.parametrize("method", MODELS)
 def test_every_method_gives_a_chunk_and_a_finite_loss(method):
     torch.manual_seed(0)
     model = build_model(SMALL.replace(method=method), in_channels=24, grid=(16, 16))
@@ -125,6 +123,8 @@ def test_every_method_gives_a_chunk_and_a_finite_loss(method):
     assert predicted.chunk.shape == (4, 10, 3)
     assert (predicted.stage is not None) == (method == "hlf")
     assert (predicted.attention is not None) == method.startswith("microhookact")
+    act_model = model.stages[0] if method == "hlf" else model  # bench flops counts these
+    assert act_model.visual(feats).tokens.shape[1] == model.visual_tokens
 
 
 def test_gradients_reach_slot_and_attention_through_the_action_loss_alone():

@@ -43,7 +43,8 @@ from microhook.evaluate.runner import ControllerSpec
 from microhook.evaluate.video import write_video
 from microhook.files import read_json_record, write_json_atomic
 from microhook.overrides import add_override_argument, parse_overrides
-from microhook.policy.configuration_microhook import CNN_BACKBONE, PRESETS, PolicyConfig, preset
+from microhook.policy.configuration_microhook import PRESETS, PolicyConfig, preset
+from microhook.policy.methods import METHODS, registered
 from microhook.sim.cli import add_contact_argument
 from microhook.sim.config import BUILTIN_SETUPS
 from microhook.sim.env import HookingEnv
@@ -171,29 +172,27 @@ def _stage_collect(out: Path, options: PipelineOptions) -> dict[str, object]:
     ).as_dict()
 
 
-BASELINES = ["microhookact_noadapt", "dinov3act", "microact3d", "hlf"]
-
-
 def methods(options: PipelineOptions) -> list[str]:
-    return ["microhookact", *BASELINES] if options.all_methods else ["microhookact"]
+    """The methods trained and evaluated (``--all-methods`` adds the paper's baselines)."""
+    when = {"always", "all_methods"} if options.all_methods else {"always"}
+    return [m.name for m in METHODS if m.reproduce in when]
 
 
 def trained_methods(options: PipelineOptions) -> list[str]:
     """The methods the train stage trains (``--all-methods`` adds Table II's CNN run)."""
-    return [*methods(options), "microhookact_cnn"] if options.all_methods else methods(options)
+    when = {"always", "all_methods", "table_ii"} if options.all_methods else {"always"}
+    return [m.name for m in METHODS if m.reproduce in when]
+
+
+def training_order(options: PipelineOptions) -> list[str]:
+    """``trained_methods``, the slowest first, so that the last trainings side by side to
+    finish are short."""
+    return sorted(trained_methods(options), key=lambda m: -registered(m).train_slowness)
 
 
 def method_config(method: str, preset_name: str, overrides: tuple[str, ...] = ()) -> PolicyConfig:
-    """The preset with the method, then ``overrides`` (``--set KEY=VALUE``). MicroACT-3D
-    takes the preset's CNN backbone, and ``microhookact_cnn`` (MicroHookACT on that CNN)
-    is trained for Table II only."""
-    if method == "microhookact_cnn":
-        config = preset(preset_name).replace(method="microhookact", **CNN_BACKBONE[preset_name])
-    else:
-        config = preset(preset_name).replace(method=method)
-    if method == "microact3d":
-        config = config.replace(**CNN_BACKBONE[preset_name])
-    return parse_overrides(config, list(overrides))
+    """The registered method's config in the preset, then ``overrides`` (``--set KEY=VALUE``)."""
+    return parse_overrides(registered(method).config(preset_name), list(overrides))
 
 
 def _train_job(job: tuple[str, PolicyConfig, Path, int, int, int]) -> dict[str, object]:
@@ -222,11 +221,7 @@ def _stage_train(out: Path, options: PipelineOptions) -> dict[str, object]:
     single-threaded process per core (a small model does not scale to two threads)."""
     from microhook.train.trainer import prepare_features
 
-    trained = trained_methods(options)
-    # The slowest first, so that the last ones to finish are short (raw-token methods
-    # attend over 256 tokens, MicroHookACT over 89, the CNN maps are 7x7).
-    slow_first = ["hlf", "dinov3act", "microhookact", "microhookact_noadapt"]
-    trained.sort(key=lambda m: slow_first.index(m) if m in slow_first else len(slow_first))
+    trained = training_order(options)
     configs = {}
     for method in trained:
         config = method_config(method, options.preset, options.policy_overrides)

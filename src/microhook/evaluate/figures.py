@@ -17,6 +17,7 @@ import numpy as np
 
 from microhook.evaluate.metrics import fisher_exact_p
 from microhook.files import atomic_path
+from microhook.policy.methods import BY_NAME
 
 SETUP_TITLES = {
     "standard": "Standard",
@@ -25,28 +26,23 @@ SETUP_TITLES = {
     "new_angle": "New Angle",
     "new_fme": "New FME",
 }
-METHOD_TITLES = {
-    "microact3d": "MicroACT-3D",
-    "hlf": "HLF",
-    "dinov3act": "DINOv3ACT",
-    "microhookact_noadapt": "Ours w/o Adapt.",
-    "microhookact": "Ours (MicroHookACT)",
-    "expert": "Scripted expert (reference)",
-}
-# Table I of the paper: successes per setup (of 10, 5, 5, 5, 5), overall, mean time (s).
-PAPER_TABLE_I = {
-    "microact3d": ([8, 1, 0, 2, 4], 15, 16.1),
-    "hlf": ([9, 2, 5, 4, 5], 25, 16.4),
-    "dinov3act": ([5, 0, 3, 4, 3], 15, 11.7),
-    "microhookact_noadapt": ([8, 1, 5, 3, 3], 20, 12.8),
-    "microhookact": ([10, 5, 5, 5, 4], 29, 11.5),
-}
+EXPERT_TITLE = "Scripted expert (reference)"
+# Table II of the paper: (recall, focality) per backbone; Table I's rows are the methods'
+# (policy.methods).
 PAPER_TABLE_II = {
     "ResNet-18 (learnable)": (0.99, 0.21),
     "ResNet-18 (frozen)": (0.95, 0.21),
     "DINOv3-ViT (learnable)": (0.99, 0.02),
     "DINOv3-ViT (frozen)": (0.97, 0.35),
 }
+
+
+def title(name: str) -> str:
+    """A result's name in tables and figures: its method's label (``policy.methods``),
+    the expert's, or the name itself (a run of no registered method)."""
+    if name == "expert":
+        return EXPERT_TITLE
+    return BY_NAME[name].label if name in BY_NAME else name
 
 
 def table_one_rows(
@@ -70,7 +66,7 @@ def table_one_rows(
                 cell += f" [{low:.2f}, {high:.2f}]"
             cells.append(cell)
         time = table["overall"]["mean_time_s"]
-        label = METHOD_TITLES.get(method, method)
+        label = title(method)
         rows.append(
             {
                 "label": f"{label} (measured)",
@@ -79,12 +75,18 @@ def table_one_rows(
                 "time": f"{time:.1f}" if time is not None else "–",
             }
         )
-        if method in PAPER_TABLE_I and paper:
-            wins, overall, ptime = PAPER_TABLE_I[method]
+        quoted = BY_NAME[method].paper_row if method in BY_NAME else None
+        if quoted is not None and paper:
             counts = [10, 5, 5, 5, 5]
-            cells = [f"{w}/{n}" for w, n in zip(wins, counts, strict=True)] + [f"{overall}/30"]
+            cells = [f"{w}/{n}" for w, n in zip(quoted.successes, counts, strict=True)]
+            cells.append(f"{quoted.overall}/30")
             rows.append(
-                {"label": f"{label} (paper)", "kind": "paper", "cells": cells, "time": str(ptime)}
+                {
+                    "label": f"{label} (paper)",
+                    "kind": "paper",
+                    "cells": cells,
+                    "time": str(quoted.time_s),
+                }
             )
     return rows
 
@@ -126,7 +128,7 @@ def comparisons(
 
 def comparison_markdown(rows: dict[str, dict[str, Any]], reference: str = "microhookact") -> str:
     """The rows of ``comparisons`` as a table: who is ahead, by how much, and the p."""
-    ours = METHOD_TITLES.get(reference, reference)
+    ours = title(reference)
     lines = [
         f"| Method | Overall | {ours} | {ours} minus method (points) | Fisher p (two-sided) |",
         "| --- | --- | --- | --- | --- |",
@@ -135,7 +137,7 @@ def comparison_markdown(rows: dict[str, dict[str, Any]], reference: str = "micro
         rate = row["successes"] / row["rollouts"]
         ref_rate = row["reference_successes"] / row["reference_rollouts"]
         lines.append(
-            f"| {METHOD_TITLES.get(method, method)} | {row['successes']}/{row['rollouts']} "
+            f"| {title(method)} | {row['successes']}/{row['rollouts']} "
             f"| {row['reference_successes']}/{row['reference_rollouts']} "
             f"| {100 * (ref_rate - rate):+.1f} | {row['fisher_p']:.3g} |"
         )
@@ -190,7 +192,7 @@ def trajectories_figure(results: dict[str, list[dict[str, Any]]], path: Path) ->
                 ax.plot(rel[:, 0], rel[:, 2], color=color, lw=0.8, alpha=0.8)
                 ax.plot(rel[:, 1], rel[:, 2], color=color, lw=0.8, alpha=0.35, ls="--")
             ax.invert_yaxis()
-            ax.set_title(f"{METHOD_TITLES.get(method, method)}\n{SETUP_TITLES[setup]}", fontsize=8)
+            ax.set_title(f"{title(method)}\n{SETUP_TITLES[setup]}", fontsize=8)
             ax.tick_params(labelsize=6)
             if j == 0:
                 ax.set_ylabel("C-Z from start (um)", fontsize=7)

@@ -37,7 +37,7 @@ from microhook.evaluate.report_html import Evaluation, write_html_report
 from microhook.evaluate.rollout import RolloutConfig, rollout
 from microhook.evaluate.runner import ControllerSpec, summarise
 from microhook.files import read_json_record, write_json_atomic, write_text_atomic
-from microhook.policy.configuration_microhook import CNN_BACKBONE, preset
+from microhook.policy.methods import registered
 from microhook.sim.config import load_setup
 from microhook.sim.optics import depth_of_field_um
 
@@ -123,9 +123,9 @@ def table_two_rows(
     backbones not run, with why. ``device`` is the type the trainings ran on (``cpu``,
     ``cuda``)."""
     configs = {
-        "ViT": (preset(preset_name), "DINOv3-ViT", "dinov3_vitb16", vit),
+        "ViT": (registered("microhookact").config(preset_name), "DINOv3-ViT", "dinov3_vitb16", vit),
         "CNN": (
-            preset(preset_name).replace(**CNN_BACKBONE[preset_name]),
+            registered("microhookact_cnn").config(preset_name),
             "ResNet-18",
             "resnet18",
             cnn,

@@ -26,7 +26,7 @@ import cv2
 import jinja2
 import numpy as np
 
-from microhook.evaluate.figures import METHOD_TITLES, SETUP_TITLES, plt, table_one_rows
+from microhook.evaluate.figures import SETUP_TITLES, plt, table_one_rows, title
 from microhook.evaluate.runner import summarise
 from microhook.evaluate.video import decode_jpeg_base64
 from microhook.files import atomic_directory, atomic_path, write_bytes_atomic, write_text_atomic
@@ -52,8 +52,8 @@ class Evaluation:
     """One method's rollouts on one protocol, as the page shows them."""
 
     method: str
-    """The method's name (a key of ``figures.METHOD_TITLES`` gets its title and the
-    paper's row)."""
+    """The method's name (a registered method, ``policy.methods``, gets its label and the
+    paper's row; ``figures.title``)."""
     protocol: str
     rows: list[dict[str, Any]]
     """The rows of ``rollouts.json``."""
@@ -165,7 +165,7 @@ def _page_row(index: int, evaluation: Evaluation, row: dict[str, Any]) -> dict[s
     """What the template needs of one rollout."""
     return {
         "id": f"r{index}",
-        "method": METHOD_TITLES.get(evaluation.method, evaluation.method),
+        "method": title(evaluation.method),
         "protocol": evaluation.protocol,
         "setup": SETUP_TITLES.get(row["setup"], row["setup"]),
         "seed": row["seed"],

@@ -56,6 +56,8 @@ class PolicyModel(nn.Module, ABC):
     """A method's trainable head on the (frozen, cached) backbone's feature map."""
 
     config: PolicyConfig
+    visual_tokens: int
+    """Visual tokens ACT reads per call (HLF: one stage policy's)."""
 
     @abstractmethod
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:

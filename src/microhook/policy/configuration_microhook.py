@@ -3,7 +3,8 @@
 A config is saved as JSON beside every checkpoint and checked when the checkpoint is
 loaded. Two presets: ``paper`` (section II and III of the paper, for a GPU) and ``cpu``
 (the default: the same modules and token counts on a grid that a 2-core CPU can afford;
-every difference is listed in ``PRESET_DIFFERENCES`` and in docs/policy.md).
+every difference is listed in ``PRESET_DIFFERENCES`` and in docs/policy.md). What each
+method changes in a preset is declared with the method, in ``policy.methods``.
 """
 
 from __future__ import annotations
@@ -12,21 +13,18 @@ import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 CONFIG_VERSION = 1
-Method = Literal["microhookact", "microhookact_noadapt", "dinov3act", "microact3d", "hlf"]
 
 
 @dataclass(frozen=True)
 class PolicyConfig:
     """Architecture and training of one policy (MicroHookACT or a baseline)."""
 
-    method: Method = "microhookact"
-    """microhookact; microhookact_noadapt (no progress modulation); dinov3act (ACT on the
-    raw frozen ViT tokens); microact3d (ACT on the preset's CNN map, ``CNN_BACKBONE``:
-    ResNet-18 in the paper preset, EfficientNet-Lite0 in the cpu preset); hlf (one ACT
-    per stage)."""
+    method: str = "microhookact"
+    """The model (``modeling_microhook.MODELS``); a registered method (``policy.methods``)
+    sets it, and its other fields where it differs from the preset."""
     preset: str = "cpu"
     """Name of the preset this config came from (informational)."""
 
@@ -218,9 +216,10 @@ PRESETS: dict[str, PolicyConfig] = {
     ),
 }
 
-# MicroACT-3D's CNN. No package ships ImageNet ResNet-18 weights, so the cpu preset uses
-# the packaged ImageNet EfficientNet-Lite0; with a GPU and a local ResNet-18 file, set
-# backbone=resnet18, backbone_weights=PATH, learnable_backbone=True.
+# Each preset's CNN: MicroACT-3D's and Table II's CNN run's (policy.methods). No package
+# ships ImageNet ResNet-18 weights, so the cpu preset uses the packaged ImageNet
+# EfficientNet-Lite0; with a GPU and a local ResNet-18 file, set backbone=resnet18,
+# backbone_weights=PATH, learnable_backbone=True.
 CNN_BACKBONE: dict[str, dict[str, Any]] = {
     "cpu": {
         "backbone": "efficientnet_lite0",

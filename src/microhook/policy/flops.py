@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from typing import Any, get_args
+from typing import Any
 
 import torch
 from torch.nn.attention import SDPBackend, sdpa_kernel
@@ -24,7 +24,8 @@ from torch.utils.flop_counter import FlopCounterMode
 from microhook.policy.backbones import build_backbone
 from microhook.policy.backbones.base import Backbone, seeded_init
 from microhook.policy.backbones.vit import ViTBackbone
-from microhook.policy.configuration_microhook import CNN_BACKBONE, Method, PolicyConfig, preset
+from microhook.policy.configuration_microhook import PolicyConfig
+from microhook.policy.methods import BY_NAME, registered
 from microhook.policy.modeling_microhook import build_model
 
 COUNTER_NOTE = (
@@ -83,12 +84,7 @@ def _tokens(backbone: Backbone) -> dict[str, Any]:
     return out
 
 
-def _head_tokens(config: PolicyConfig, grid: tuple[int, int]) -> dict[str, int]:
-    if config.method in ("microhookact", "microhookact_noadapt"):
-        visual = config.global_pool**2 + config.local_size**2
-    else:
-        side = int(config.max_raw_tokens**0.5)
-        visual = min(grid[0], side) * min(grid[1], side)
+def _head_tokens(config: PolicyConfig, visual: int) -> dict[str, int]:
     return {
         "visual": visual,
         "encoder": 1 + visual,  # the latent token first
@@ -184,7 +180,7 @@ def preset_flops(config: PolicyConfig, batch: int) -> dict[str, Any]:
             if k in ("name", "input_size", "stride", "block", "learnable")
         }
         | tokens,
-        "head_tokens": _head_tokens(config, grid),
+        "head_tokens": _head_tokens(config, model.visual_tokens),
         "executed_steps": config.executed_steps,
         "train_batch": batch,
         "parameters": {
@@ -208,10 +204,8 @@ def bench_flops(
     (``repeats`` unused: a count is exact). ``input_size``, ``stride`` and ``local_size``
     override every preset's (tests count a tiny size); ``batch`` is the training batch
     (default the preset's)."""
-    if method not in get_args(Method):
-        raise ValueError(
-            f"option 'method': expected one of {list(get_args(Method))}, got {method!r}"
-        )
+    if method not in BY_NAME:
+        raise ValueError(f"option 'method': expected one of {list(BY_NAME)}, got {method!r}")
     changes: dict[str, Any] = {}
     for field, value in (
         ("input_size", input_size),
@@ -222,10 +216,7 @@ def bench_flops(
             changes[field] = int(value)
     results = []
     for name in presets.split(","):
-        config = preset(name).replace(method=method)
-        if method == "microact3d":  # its CNN, as `microhook reproduce` trains it
-            config = config.replace(**CNN_BACKBONE[name])
-        config = config.replace(**changes)
+        config = registered(method).config(name).replace(**changes)
         size = config.batch_size if batch is None else int(batch)
         if size < 1:
             raise ValueError(f"option 'batch': expected at least 1, got {size}")

@@ -31,6 +31,10 @@ from microhook.policy.base import Batch, ModelOutput, PolicyModel
 from microhook.policy.configuration_microhook import PolicyConfig
 
 N_STAGES = 3
+RAW_METHODS = ("dinov3act", "microact3d")
+"""The ``PolicyConfig.method`` values of ACT on the raw feature map."""
+MODELS = ["microhookact", "microhookact_noadapt", *RAW_METHODS, "hlf"]
+"""Every ``PolicyConfig.method`` this module builds (``policy.methods`` names them)."""
 
 
 @dataclass
@@ -159,8 +163,14 @@ class ACTPolicyModel(PolicyModel):
         if config.method in ("microhookact", "microhookact_noadapt"):
             adaptive = config.method == "microhookact"
             self.visual: nn.Module = MicroHookVisual(config, in_channels, grid, adaptive)
-        else:
+            self.visual_tokens = config.global_pool**2 + config.local_size**2
+        elif config.method in RAW_METHODS:
             self.visual = RawVisual(config, in_channels, grid)
+            self.visual_tokens = self.visual.pooled[0] * self.visual.pooled[1]
+        else:
+            raise ValueError(
+                f"config field 'method': expected one of {MODELS}, got {config.method!r}"
+            )
         self.act = _act(config)
 
     def predict_action_chunk(
@@ -203,6 +213,7 @@ class HLFModel(PolicyModel):
             ACTPolicyModel(config.replace(method="dinov3act"), in_channels, grid)
             for _ in range(N_STAGES)
         )
+        self.visual_tokens = self.stages[0].visual_tokens
         self.selector = nn.Sequential(
             nn.Conv2d(in_channels, config.dim, kernel_size=1),
             nn.ReLU(),

@@ -7,7 +7,8 @@ from pathlib import Path
 
 from microhook.devices import add_device_arguments
 from microhook.overrides import add_override_argument, parse_overrides
-from microhook.policy.configuration_microhook import PRESETS, PolicyConfig, preset
+from microhook.policy.configuration_microhook import PRESETS, PolicyConfig
+from microhook.policy.methods import BY_NAME, registered
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -15,8 +16,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--preset", choices=sorted(PRESETS), help="config preset (default: cpu)")
     parser.add_argument(
         "--method",
-        choices=["microhookact", "microhookact_noadapt", "dinov3act", "microact3d", "hlf"],
-        help="policy (default: microhookact)",
+        choices=list(BY_NAME),
+        help="policy (default: microhookact), as `microhook reproduce` trains it",
     )
     parser.add_argument("--data", type=Path, required=True, help="directory of episodes")
     parser.add_argument("--out", type=Path, required=True, help="run directory")
@@ -82,7 +83,7 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _base_config(args: argparse.Namespace) -> PolicyConfig:
-    """The run's saved config when resuming one, else the preset with the method."""
+    """The run's saved config when resuming one, else the method's in the preset."""
     saved = args.out / "config.json"
     if args.resume and saved.is_file():
         if args.preset or args.method:
@@ -91,4 +92,4 @@ def _base_config(args: argparse.Namespace) -> PolicyConfig:
                 "--preset and --method do not apply (change fields with --set)"
             )
         return PolicyConfig.load(saved)
-    return preset(args.preset or "cpu").replace(method=args.method or "microhookact")
+    return registered(args.method or "microhookact").config(args.preset or "cpu")
