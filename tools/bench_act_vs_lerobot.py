@@ -104,14 +104,12 @@ def wait_for_pytest(deadline_utc: str, poll_s: float) -> dict[str, Any]:
 
 def build_ours() -> tuple[Any, Any, Any, Any]:
     from microhook.data.dataset import NormStats
-    from microhook.policy.configuration_microhook import CNN_BACKBONE, preset
     from microhook.policy.inference import Policy
+    from microhook.policy.methods import registered
     from microhook.policy.modeling_microhook import build_model
     from microhook.train.trainer import backbone_for
 
-    config = preset("paper").replace(
-        method="microact3d", **CNN_BACKBONE["paper"], random_backbone=True
-    )
+    config = registered("microact3d").config("paper").replace(random_backbone=True)
     assert (config.chunk, config.dim, config.heads, config.feedforward) == (
         CHUNK,
         DIM,

@@ -39,17 +39,8 @@ done
 "${cli[@]}" collect --episodes 4 --out "$out/demos" >/dev/null
 "${cli[@]}" train --preset paper --data "$out/demos" --out "$out/run_paper" --val-episodes 1 \
   --no-feature-cache --device cuda --set epochs=1 --set random_backbone=true
-"$py" - "$out" <<'PY'
-import sys
-from pathlib import Path
-from microhook.policy.configuration_microhook import CNN_BACKBONE, preset
-from microhook.train.trainer import train
-out = Path(sys.argv[1])
-config = preset("paper").replace(
-    method="microact3d", **CNN_BACKBONE["paper"], random_backbone=True, epochs=1
-)
-train(config, out / "demos", out / "run_resnet", val_episodes=1, device="cuda", progress=False)
-PY
+"${cli[@]}" train --preset paper --method microact3d --data "$out/demos" --out "$out/run_resnet" \
+  --val-episodes 1 --device cuda --set epochs=1 --set random_backbone=true
 cp "$out/run_paper/history.json" "$out/train_paper_history.json"
 cp "$out/run_resnet/history.json" "$out/train_resnet_history.json"
 # 5. Batched evaluation on the GPU (a throwaway cpu-preset policy, 16 rollouts).
