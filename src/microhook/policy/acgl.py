@@ -4,7 +4,9 @@ Both crops are centred on the attention centroid (or its peak, ``crop_centre``) 
 padded beyond the map:
 
 * global coarse: a window of F's own size, average-pooled to ``pool x pool`` (64 tokens);
-* local fine: a ``local x local`` window at full resolution (121 tokens).
+* local fine: a ``local x local`` window at full resolution (121 tokens), or, with
+  ``local_source: "roi"``, the central window of a finer map of a crop of the frame at
+  the crop centre (``policy.roi``).
 
 Crops are sampled bilinearly at the (continuous) centroid, which for an integer centroid
 equals an integer crop; the centroid is detached (where to look is decided by the
@@ -45,15 +47,22 @@ class ACGL(nn.Module):
         self.local_pos = nn.Parameter(torch.randn(local * local, dim) * 0.02)
 
     def forward(
-        self, attentive: torch.Tensor, centroid: torch.Tensor
+        self, attentive: torch.Tensor, centroid: torch.Tensor, local_map: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``attentive`` F (B, D, H, W) -> (global (B, pool^2, D), local (B, local^2, D))."""
+        """``attentive`` F (B, D, H, W) -> (global (B, pool^2, D), local (B, local^2, D)).
+        With ``local_map`` (B, D, g, g), a map already centred where to look (the ROI
+        crop's), the local tokens are its central window instead of F's at the centroid."""
         h, w = self.grid
         centre = centroid.detach()
         window = centred_crop(attentive, centre, max(h, w))
         coarse = F.adaptive_avg_pool2d(window, self.pool).flatten(2).transpose(1, 2)
-        fine = centred_crop(attentive, centre, self.local).flatten(2).transpose(1, 2)
-        return coarse + self.global_pos, fine + self.local_pos
+        if local_map is None:
+            fine = centred_crop(attentive, centre, self.local)
+        else:
+            g_h, g_w = local_map.shape[-2:]
+            middle = local_map.new_tensor([g_w / 2.0, g_h / 2.0]).expand(len(local_map), 2)
+            fine = centred_crop(local_map, middle, self.local)
+        return coarse + self.global_pos, fine.flatten(2).transpose(1, 2) + self.local_pos
 
 
 class ProgressHead(nn.Module):

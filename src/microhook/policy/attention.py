@@ -36,6 +36,11 @@ class ObjectAttention(nn.Module):
         q = self.to_q(self.norm_slot(slot))
         return torch.sigmoid(torch.einsum("bd,bnd->bn", q, keys) / math.sqrt(self.dim))
 
+    def attend(self, slot: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
+        """Eq. 2 of a given ``slot`` (B, D) over other ``tokens`` (B, N, D) -> (B, N)
+        (MicroHookACT weighs its ROI crop's tokens with the final slot's attention)."""
+        return self.attention(slot, self.to_k(self.norm_inputs(tokens)))
+
     def forward(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``tokens`` (B, N, D) -> (attention A^L (B, N), slot s^{L+1} (B, D))."""
         x = self.norm_inputs(tokens)

@@ -24,7 +24,8 @@ from microhook.policy.configuration_microhook import PolicyConfig
 Batch = dict[str, torch.Tensor]
 """A training batch: ``features`` (B, C, H, W) float32, ``actions`` (B, k, 3) normalised
 chunks, ``mask`` (B, k) bool (valid steps), ``progress`` (B,) eq. 6 labels, ``stage`` (B,)
-int64 (0 coarse alignment, 1 fine alignment, 2 threading)."""
+int64 (0 coarse alignment, 1 fine alignment, 2 threading); with ``local_source: "roi"``
+also ``local_features`` (B, C, g, g), the ROI crop's map (``policy.roi``)."""
 
 
 @dataclass
@@ -65,7 +66,12 @@ class PolicyModel(nn.Module, ABC):
 
     @abstractmethod
     def predict_action_chunk(
-        self, features: torch.Tensor, stage: torch.Tensor | None = None
+        self,
+        features: torch.Tensor,
+        stage: torch.Tensor | None = None,
+        local_features: torch.Tensor | None = None,
     ) -> ModelOutput:
         """Chunks for (B, C, H, W) ``features``. ``stage`` is each row's stage so far
-        (B,) int64 (HLF only; None: 0); other methods ignore it."""
+        (B,) int64 (HLF only; None: 0); other methods ignore it. ``local_features``
+        (B, C, g, g) is the ROI crop's map (MicroHookACT with ``local_source: "roi"``
+        only)."""

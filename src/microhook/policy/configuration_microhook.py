@@ -57,6 +57,19 @@ class PolicyConfig:
     """Where the ACGL crops are centred: 'centroid' of the attention map (the paper) or
     its 'peak' cell (the cpu preset's: the centroid of an attention spread over the
     whole needle lies on its body, docs/policy.md)."""
+    local_source: str = "grid"
+    """Where the local fine tokens come from: 'grid', the window of the global map at the
+    crop centre (the paper); or 'roi', the central ``local_size`` x ``local_size`` tokens
+    of a ``roi_crop_px`` crop of the full-resolution frame at the ``roi_locator``'s
+    attention peak, run through the backbone at stride patch / 2 (policy.roi,
+    docs/policy.md)."""
+    roi_locator: str | None = None
+    """local_source 'roi': the trained MicroHookACT run whose attention peak on the global
+    map centres the crop; its config and visual weights are copied into the run
+    (RUN/locator/), which then loads without this directory."""
+    roi_crop_px: int = 112
+    """local_source 'roi': side (px) of the crop of the full-resolution frame (112 px of
+    the 384 px ROI: about 258 um; 15x15 tokens of about 16 um for a patch of 14)."""
     tau: float = 0.2
     """Temperature of eq. 7."""
     delta: float = -1.5
@@ -178,6 +191,9 @@ ADDED_FIELDS = (
     "switch_repeats",
     "switch_window",
     "ema_decay",
+    "local_source",
+    "roi_locator",
+    "roi_crop_px",
 )
 """Fields added after config version 1; a config without them gets their default, which
 reproduces the older runs."""

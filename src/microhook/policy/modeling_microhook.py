@@ -3,7 +3,10 @@
 Every method is "visual module -> ACT" with the same ACT configuration (paper III-C):
 
 * ``microhookact``: 1x1 projection to D -> object attention -> F = H * A -> ACGL tokens
-  (64 global + 121 local) -> modulated by the predicted progress (eq. 7-8);
+  (64 global + 121 local) -> modulated by the predicted progress (eq. 7-8); with
+  ``local_source: "roi"`` the local tokens come from a full-resolution crop's own map
+  (``policy.roi``), projected by its own 1x1 convolution and weighed by the final
+  slot's attention over it;
 * ``microhookact_noadapt``: the same tokens concatenated without modulation;
 * ``dinov3act`` / ``microact3d``: the raw feature map (the frozen ViT, or the preset's
   CNN: ResNet-18 in the paper preset, EfficientNet-Lite0 in the cpu preset), projected
@@ -31,6 +34,8 @@ from microhook.policy.base import Batch, ModelOutput, PolicyModel
 from microhook.policy.configuration_microhook import PolicyConfig
 
 N_STAGES = 3
+MICROHOOK_METHODS = ("microhookact", "microhookact_noadapt")
+"""The ``PolicyConfig.method`` values of the MicroHookACT visual module."""
 RAW_METHODS = ("dinov3act", "microact3d")
 """The ``PolicyConfig.method`` values of ACT on the raw feature map."""
 MODELS = ["microhookact", "microhookact_noadapt", *RAW_METHODS, "hlf"]
@@ -61,6 +66,8 @@ class VisualOutput:
 
 
 CROP_CENTRES = {"centroid": attention_centroid, "peak": attention_peak}
+LOCAL_SOURCES = ("grid", "roi")
+"""``PolicyConfig.local_source``: the global map's window, or the ROI crop's map."""
 
 
 class MicroHookVisual(nn.Module):
@@ -75,6 +82,11 @@ class MicroHookVisual(nn.Module):
                 f"config field 'crop_centre': expected one of {sorted(CROP_CENTRES)}, "
                 f"got {config.crop_centre!r}"
             )
+        if config.local_source not in LOCAL_SOURCES:
+            raise ValueError(
+                f"config field 'local_source': expected one of {list(LOCAL_SOURCES)}, "
+                f"got {config.local_source!r}"
+            )
         self.config = config
         self.grid = grid
         self.adaptive = adaptive
@@ -83,14 +95,35 @@ class MicroHookVisual(nn.Module):
         self.attention = ObjectAttention(config.dim, config.slot_iterations)
         self.acgl = ACGL(config.dim, grid, config.global_pool, config.local_size)
         self.progress = ProgressHead(config.dim)
+        # Last, so that the modules above draw the same initial weights in either mode.
+        # Its own projection: the crop's tokens see the frame at another scale and stride.
+        self.roi_proj = (
+            nn.Conv2d(in_channels, config.dim, kernel_size=1)
+            if config.local_source == "roi"
+            else None
+        )
 
-    def forward(self, features: torch.Tensor) -> VisualOutput:
+    def forward(
+        self, features: torch.Tensor, local_features: torch.Tensor | None = None
+    ) -> VisualOutput:
+        """Tokens of (B, C, h, w) ``features``; ``local_features`` (B, C, g, g) is the ROI
+        crop's map (required with ``local_source: "roi"``, unused otherwise)."""
         h, w = self.grid
         projected = self.proj(features)  # H: (B, D, h, w)
         attn, slot = self.attention(projected.flatten(2).transpose(1, 2))
         attentive = projected * attn.view(-1, 1, h, w)  # F = H * A^L
         centroid = self.crop_centre(attn, h, w)
-        coarse, fine = self.acgl(attentive, centroid)
+        local_map = None
+        if self.roi_proj is not None:
+            if local_features is None:
+                raise ValueError(
+                    "local_source 'roi': the model needs the ROI crop's features "
+                    "(local_features), none were given"
+                )
+            crop = self.roi_proj(local_features)  # H of the crop: (B, D, g, g)
+            crop_attn = self.attention.attend(slot, crop.flatten(2).transpose(1, 2))
+            local_map = crop * crop_attn.view(-1, 1, *crop.shape[-2:])
+        coarse, fine = self.acgl(attentive, centroid, local_map)
         progress = self.progress(slot)
         if self.adaptive:
             # The weights follow the predicted progress; p learns from its own loss only.
@@ -160,7 +193,7 @@ class ACTPolicyModel(PolicyModel):
     def __init__(self, config: PolicyConfig, in_channels: int, grid: tuple[int, int]) -> None:
         super().__init__()
         self.config = config
-        if config.method in ("microhookact", "microhookact_noadapt"):
+        if config.method in MICROHOOK_METHODS:
             adaptive = config.method == "microhookact"
             self.visual: nn.Module = MicroHookVisual(config, in_channels, grid, adaptive)
             self.visual_tokens = config.global_pool**2 + config.local_size**2
@@ -173,17 +206,25 @@ class ACTPolicyModel(PolicyModel):
             )
         self.act = _act(config)
 
+    def _visual(self, features: torch.Tensor, local_features: torch.Tensor | None) -> VisualOutput:
+        if local_features is None:
+            return self.visual(features)
+        return self.visual(features, local_features)
+
     def predict_action_chunk(
-        self, features: torch.Tensor, stage: torch.Tensor | None = None
+        self,
+        features: torch.Tensor,
+        stage: torch.Tensor | None = None,
+        local_features: torch.Tensor | None = None,
     ) -> ModelOutput:
-        visual = self.visual(features)
+        visual = self._visual(features, local_features)
         chunk, _, _ = self.act(visual.tokens)
         return ModelOutput(chunk, **_visual_fields(visual))
 
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
         """Eq. 9 on a batch of normalised chunks; returns (loss, its parts)."""
         actions, mask = batch["actions"], batch["mask"]
-        visual = self.visual(batch["features"])
+        visual = self._visual(batch["features"], batch.get("local_features"))
         chunk, mu, logvar = self.act(visual.tokens, actions, mask)
         valid = mask[..., None].to(chunk.dtype)
         l1 = (torch.abs(chunk - actions) * valid).sum() / (valid.sum() * actions.shape[-1]).clamp(
@@ -225,7 +266,10 @@ class HLFModel(PolicyModel):
         )
 
     def predict_action_chunk(
-        self, features: torch.Tensor, stage: torch.Tensor | None = None
+        self,
+        features: torch.Tensor,
+        stage: torch.Tensor | None = None,
+        local_features: torch.Tensor | None = None,
     ) -> ModelOutput:
         """Each row's chunk from the policy of its stage: the later of the one it had
         (``stage``, default 0) and the selector's choice."""
@@ -257,6 +301,11 @@ class HLFModel(PolicyModel):
 
 def build_model(config: PolicyConfig, in_channels: int, grid: tuple[int, int]) -> PolicyModel:
     """The model of ``config.method`` for a backbone with this channel count and grid."""
+    if config.local_source == "roi" and config.method not in MICROHOOK_METHODS:
+        raise ValueError(
+            f"config field 'local_source': 'roi' replaces MicroHookACT's local tokens; "
+            f"method {config.method!r} has none"
+        )
     if config.method == "hlf":
         return HLFModel(config, in_channels, grid)
     return ACTPolicyModel(config, in_channels, grid)
