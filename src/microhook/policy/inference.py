@@ -7,7 +7,9 @@ frozen backbone, the method's ``PolicyModel`` and the training split's normalisa
 runs on 384x384 RGB frames (``predict_action_chunks`` on the frames of several rollouts
 at once) and returns the action chunk in {C} (um, denormalised) with the object
 attention map, its centroid, the predicted progress and the modulation weights. HLF
-keeps each rollout's stage between calls (``reset()`` starts a new rollout).
+keeps each rollout's stage between calls (``reset()`` starts a new rollout). With
+``local_source: "roi"`` each call also crops the full-resolution frame at the run's
+locator's attention peak and runs the backbone's crop pass (``policy.roi``).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from microhook.policy.backbones import backbone_for
 from microhook.policy.base import ModelOutput, PolicyModel
 from microhook.policy.configuration_microhook import PolicyConfig
 from microhook.policy.modeling_microhook import build_model
+from microhook.policy.roi import RoiCropper, cropper_of_run
 
 
 @dataclass
@@ -67,6 +70,7 @@ class Policy(Controller):
         executed_steps: int | None = None,
         device: str | torch.device = "cpu",
         precision: str = "fp32",
+        roi: RoiCropper | None = None,
     ) -> None:
         steps = config.executed_steps if executed_steps is None else executed_steps
         if not 1 <= steps <= config.chunk:
@@ -79,6 +83,8 @@ class Policy(Controller):
         self.precision = resolve_precision(precision, self.device)
         self.backbone = backbone.to(self.device).eval()
         self.model = model.to(self.device).eval()
+        self.roi = None if roi is None else roi.to(self.device).eval()
+        """The crop pass of a ``local_source: "roi"`` run."""
         self.stats = stats
         self.stages: dict[int, int] = {}
         """HLF's stage per rollout."""
@@ -126,7 +132,8 @@ class Policy(Controller):
                     "checkpoint has no backbone weights"
                 )
             backbone.load_state_dict(load_file(trained))
-        return cls(config, backbone, model, stats, executed_steps, device, precision)
+        roi = cropper_of_run(run, config, backbone) if config.local_source == "roi" else None
+        return cls(config, backbone, model, stats, executed_steps, device, precision, roi)
 
     def start(self, rollout: int) -> None:
         self.stages[rollout] = 0
@@ -163,7 +170,9 @@ class Policy(Controller):
         x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).to(self.device)
         stage = torch.tensor(list(stages), dtype=torch.int64, device=self.device)
         with autocast(self.device, self.precision):
-            predicted = self.model.predict_action_chunk(self.backbone(x), stage)
+            features = self.backbone(x)
+            local = None if self.roi is None else self.roi(x, features)
+            predicted = self.model.predict_action_chunk(features, stage, local)
         return [self._row(predicted, i) for i in range(len(images))]
 
     def _row(self, predicted: ModelOutput, i: int) -> PolicyOutput:
