@@ -62,6 +62,7 @@ def pack_run(spec: ControllerSpec) -> RunFiles:
     weights file, under ``backbone/``), checked here so that a missing one fails before
     any task starts."""
     from microhook.policy.configuration_microhook import PolicyConfig
+    from microhook.policy.roi import LOCATOR_DIR, LOCATOR_FILES
 
     run = Path(spec.run or "")
     config = PolicyConfig.load(run / "config.json")
@@ -73,6 +74,9 @@ def pack_run(spec: ControllerSpec) -> RunFiles:
     if config.learnable_backbone:  # the trained backbone is saved beside the model
         name = f"{spec.checkpoint}/backbone.safetensors"
         paths[name] = run / name
+    if config.local_source == "roi":  # the locator it copied (policy.roi)
+        for name in LOCATOR_FILES:
+            paths[f"{LOCATOR_DIR}/{name}"] = run / LOCATOR_DIR / name
     if config.backbone_weights:
         weights = Path(config.backbone_weights).expanduser()
         if not weights.is_file():

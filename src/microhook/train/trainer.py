@@ -6,7 +6,10 @@ memory as one tensor, normalise the targets with statistics of the training spli
 then AdamW on eq. 9 with a validation loss on the held-out episodes after every epoch.
 A learnable backbone (or ``use_feature_cache=False``) runs on every step's frames
 instead. Devices and bf16 come from :mod:`microhook.devices`; data-parallel training
-under ``torchrun`` from :mod:`microhook.train.distributed`. A run directory holds::
+under ``torchrun`` from :mod:`microhook.train.distributed`. With ``local_source:
+"roi"`` the crops of the full-resolution frames at the locator's attention peaks
+(``policy.roi``) are a second cached feature array, computed after the global one. A
+run directory holds::
 
     config.json         the PolicyConfig (checked on load)
     norm_stats.json     action/progress normalisation of the training split
@@ -16,6 +19,7 @@ under ``torchrun`` from :mod:`microhook.train.distributed`. A run directory hold
                         plain weights live in state.pt for resuming)
     history.json        per-epoch losses, samples/s, wall time
     tb/                 TensorBoard logs
+    locator/            local_source "roi": the locator's config and weights (policy.roi)
 
 Resume is exact: each epoch's sample order, copy choice and dropout come from seeds
 derived from (seed, epoch), and the optimizer state is saved, so resuming after epoch e
@@ -29,6 +33,7 @@ import dataclasses
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -50,6 +55,7 @@ from microhook.policy.backbones import Backbone, backbone_for
 from microhook.policy.backbones.base import file_sha256
 from microhook.policy.configuration_microhook import PolicyConfig
 from microhook.policy.modeling_microhook import build_model
+from microhook.policy.roi import RoiCropper, check_roi_config, roi_backbone_for, training_cropper
 from microhook.train import distributed
 from microhook.workers import context as workers_context
 from microhook.workers import pool as worker_pool
@@ -112,9 +118,14 @@ def feature_sources(
 _FEATURE_WORKER: dict[str, Any] = {}
 
 
-def _init_feature_worker(config: PolicyConfig, cache: FeatureCache, done: Any) -> None:
+def _init_feature_worker(
+    config: PolicyConfig,
+    cache: FeatureCache,
+    done: Any,
+    build: Callable[[PolicyConfig], Backbone] = backbone_for,
+) -> None:
     torch.set_num_threads(1)
-    _FEATURE_WORKER.update(backbone=backbone_for(config), cache=cache, done=done)
+    _FEATURE_WORKER.update(backbone=build(config), cache=cache, done=done)
 
 
 def _count_done(frames: int) -> None:
@@ -135,9 +146,13 @@ def cached_features(
     arrays: list[list[Source]],
     cache: FeatureCache,
     progress: bool = True,
+    build: Callable[[PolicyConfig], Backbone] = backbone_for,
+    desc: str = "features",
 ) -> list[ConcatenatedFeatures]:
     """Features of every list of sources (see :func:`feature_sources`), each list read as
     one array of its sources' memory-mapped entries; missing entries are computed once.
+    ``backbone`` is ``build(config)`` (the workers build their own; the ROI crops':
+    ``policy.roi.roi_backbone_for``); ``desc`` names the progress bar.
 
     On a CPU, missing sources are computed in parallel by single-threaded worker
     processes (one per core): a ViT on two cores runs faster as two one-thread
@@ -148,10 +163,11 @@ def cached_features(
     missing = [job for job in jobs if cache.open(cache.key(backbone, *job)) is None]
     workers = min(len(missing), os.cpu_count() or 1)
     total = sum(len(f) for f, _ in missing)
-    with tqdm(total=total, unit="frame", desc="features", disable=not progress) as bar:
+    with tqdm(total=total, unit="frame", desc=desc, disable=not progress) as bar:
         if workers > 1 and backbone.mean_px.device.type == "cpu":
             done = workers_context().Value("q", 0)
-            with worker_pool(workers, _init_feature_worker, (config, cache, done)) as pool:
+            initargs = (config, cache, done, build)
+            with worker_pool(workers, _init_feature_worker, initargs) as pool:
                 result = pool.map_async(_compute_source, missing, chunksize=1)
                 while not result.ready():
                     result.wait(1.0)
@@ -167,9 +183,28 @@ def cached_features(
         for sources in arrays
     ]
     for frames, _ in jobs:
+        while hasattr(frames, "base"):  # an augmented copy or ROI crops of an episode
+            frames = frames.base
         if isinstance(frames, EpisodeFrames):
             frames.close()
     return stacked
+
+
+def roi_cached_features(
+    config: PolicyConfig,
+    cropper: RoiCropper,
+    arrays: list[list[Source]],
+    features: list[ConcatenatedFeatures],
+    cache: FeatureCache,
+    progress: bool = True,
+) -> list[ConcatenatedFeatures]:
+    """The ROI crops' features for every list of sources, given their cached global
+    ``features``: the locator places each frame's crop, then the crops are cached as
+    sources of their own (keyed by the locator, the crop size and every crop's place)."""
+    crops = cropper.crop_sources(arrays, features, progress)
+    return cached_features(
+        config, cropper.backbone, crops, cache, progress, roi_backbone_for, "ROI features"
+    )
 
 
 @dataclass
@@ -183,6 +218,8 @@ class Batch:
     stage: torch.Tensor
     features: torch.Tensor | None = None
     images: torch.Tensor | None = None
+    local_features: torch.Tensor | None = None
+    """The ROI crops' cached features (``local_source: "roi"``)."""
 
     def to(self, device: torch.device) -> Batch:
         # Pinned host memory copies asynchronously to a GPU; on a CPU .to() is a no-op.
@@ -198,6 +235,7 @@ class Batch:
             stage=move(self.stage),  # type: ignore[arg-type]
             features=move(self.features),
             images=move(self.images),
+            local_features=move(self.local_features),
         )
 
 
@@ -252,6 +290,7 @@ class SplitData:
         stats: NormStats,
         features: list[FeatureArray] | None = None,
         frames: list[SplitFrames] | None = None,
+        local_features: list[FeatureArray] | None = None,
     ) -> None:
         if (features is None) == (frames is None):
             raise ValueError("a split needs either its features or its frames")
@@ -261,6 +300,7 @@ class SplitData:
         self.stage = torch.from_numpy(targets["stage"])
         self.n = len(self.progress)
         self.features = stack_features(features) if features is not None else None
+        self.local_features = stack_features(local_features) if local_features else None
         self.frames = frames
         self.copies = len(features) if features is not None else len(frames or [])
 
@@ -272,9 +312,12 @@ class SplitData:
         order = np.argsort(rows)
         rows, copies = rows[order], copies[order]
         index = torch.from_numpy(rows)
-        features = images = None
+        features = images = local = None
         if self.features is not None:
-            features = self.features[torch.from_numpy(copies * self.n + rows)].float()
+            stacked_rows = torch.from_numpy(copies * self.n + rows)
+            features = self.features[stacked_rows].float()
+            if self.local_features is not None:
+                local = self.local_features[stacked_rows].float()
         else:
             assert self.frames is not None
             first = self.frames[0].read(rows[:1])
@@ -290,6 +333,7 @@ class SplitData:
             stage=self.stage[index],
             features=features,
             images=images,
+            local_features=local,
         )
 
     def close(self) -> None:
@@ -300,28 +344,39 @@ class SplitData:
 class LossModule(torch.nn.Module):
     """The model's eq. 9 loss as a module's forward, the one place the trainer calls the
     model: DistributedDataParallel synchronises gradients through ``forward``, and a
-    backbone that runs in the step (learnable, or no cache) is part of it."""
+    backbone that runs in the step (learnable, or no cache) is part of it, as is the
+    ROI crop pass (``roi``) then."""
 
-    def __init__(self, model: torch.nn.Module, backbone: Backbone | None = None) -> None:
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        backbone: Backbone | None = None,
+        roi: RoiCropper | None = None,
+    ) -> None:
         super().__init__()
         self.model = model
         self.backbone = backbone
+        self.roi = roi
 
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
-        features = batch.features
+        features, local = batch.features, batch.local_features
         if features is None:
             assert self.backbone is not None and batch.images is not None
             with torch.set_grad_enabled(self.backbone.learnable and torch.is_grad_enabled()):
                 features = self.backbone(batch.images)
-        return self.model(
-            {
-                "features": features,
-                "actions": batch.actions,
-                "mask": batch.mask,
-                "progress": batch.progress,
-                "stage": batch.stage,
-            }
-        )
+            if self.roi is not None:
+                with torch.no_grad():
+                    local = self.roi(batch.images, features)
+        inputs = {
+            "features": features,
+            "actions": batch.actions,
+            "mask": batch.mask,
+            "progress": batch.progress,
+            "stage": batch.stage,
+        }
+        if local is not None:
+            inputs["local_features"] = local
+        return self.model(inputs)
 
 
 def epoch_order(
@@ -528,7 +583,13 @@ def prepare_features(
     start = time.perf_counter()
     sources = feature_sources(train_set, val_set, config.augment_copies, config.seed)
     backbone = backbone_for(config).to(resolve_device(device))
-    cached_features(config, backbone, sources, cache or FeatureCache(), progress)
+    cache = cache or FeatureCache()
+    features = cached_features(config, backbone, sources, cache, progress)
+    if config.local_source == "roi":
+        cropper = training_cropper(config, backbone)
+        roi_cached_features(
+            config, cropper.to(backbone.mean_px.device), sources, features, cache, progress
+        )
     train_set.close()
     val_set.close()
     return time.perf_counter() - start
@@ -586,6 +647,8 @@ def train(
             raise ValueError(f"config field '{name}': expected >= 0, got {getattr(config, name)}")
     if not 0.0 <= config.ema_decay < 1.0:
         raise ValueError(f"config field 'ema_decay': expected in [0, 1), got {config.ema_decay}")
+    if config.local_source == "roi":
+        check_roi_config(config)
     if micro_batches < 1:
         raise ValueError(f"micro_batches: expected >= 1, got {micro_batches}")
     if val_episodes < 1:
@@ -627,6 +690,10 @@ def train(
     in_step = backbone.learnable or not use_feature_cache
     if ranks.is_main:
         write_text_atomic(run / "backbone.json", json.dumps(backbone.describe(), indent=2))
+    roi = None
+    if config.local_source == "roi":
+        # A resumed run keeps the locator it copied; a new one copies it now (rank 0).
+        roi = training_cropper(config, backbone, run, resume, ranks.is_main).to(target)
     start = time.perf_counter()
     sources = feature_sources(train_set, val_set, config.augment_copies, config.seed)
     if in_step:
@@ -635,14 +702,22 @@ def train(
         val_data = SplitData(val_targets, stats, frames=[val_frames])
     else:
         # Rank 0 fills the cache; the others then only open its entries.
+        local: list[ConcatenatedFeatures] | None = None
         if ranks.is_main:
             features = cached_features(config, backbone, sources, cache, progress)
+            if roi is not None:
+                local = roi_cached_features(config, roi, sources, features, cache, progress)
         ranks.barrier()
         if not ranks.is_main:
             features = cached_features(config, backbone, sources, cache, False)
+            if roi is not None:
+                local = roi_cached_features(config, roi, sources, features, cache, False)
         *train_features, val_features = features
-        train_data = SplitData(train_targets, stats, features=train_features)
-        val_data = SplitData(val_targets, stats, features=[val_features])
+        train_local, val_local = (None, None) if local is None else (local[:-1], local[-1:])
+        train_data = SplitData(
+            train_targets, stats, features=train_features, local_features=train_local
+        )
+        val_data = SplitData(val_targets, stats, features=[val_features], local_features=val_local)
     feature_seconds = time.perf_counter() - start
     train_set.close()
     val_set.close()
@@ -687,8 +762,9 @@ def train(
     validated = LossModule(
         model if average is None else average.module,
         backbone if backbone_average is None else backbone_average.module,
+        roi,
     )
-    net: torch.nn.Module = LossModule(model, backbone)
+    net: torch.nn.Module = LossModule(model, backbone, roi)
     if ranks.distributed:
         net = DistributedDataParallel(
             net,
