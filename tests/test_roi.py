@@ -11,7 +11,7 @@ import pytest
 import torch
 from torch import nn
 
-from microhook.data.dataset import DatasetConfig, EpisodeDataset
+from microhook.data.dataset import DatasetConfig, EpisodeDataset, NormStats
 from microhook.data.feature_cache import ArrayFrames, ConcatenatedFeatures, FeatureCache
 from microhook.evaluate.cluster import pack_run
 from microhook.evaluate.rollout import RolloutConfig
@@ -35,9 +35,13 @@ from microhook.policy.roi import (
     roi_grid_side,
 )
 from microhook.train.trainer import (
+    LossModule,
+    SplitData,
+    SplitFrames,
     cached_features,
     feature_sources,
     roi_cached_features,
+    split_loss,
     train,
 )
 
@@ -220,6 +224,7 @@ TINY = preset("cpu").replace(
 )
 
 
+@pytest.mark.slow
 def test_a_roi_run_trains_saves_and_acts_without_its_locators_directory(demos, tmp_path):
     from microhook.cli import main
 
@@ -260,6 +265,14 @@ def test_a_roi_run_trains_saves_and_acts_without_its_locators_directory(demos, t
         x = torch.from_numpy(image).permute(2, 0, 1)[None]
         live = policy.roi(x, policy.backbone(x))[0].numpy()
     np.testing.assert_allclose(val_local[5].astype(np.float32), live, atol=2e-2, rtol=2e-3)
+    # Training without the cache crops and runs the crop pass in the step: the same loss.
+    stats = NormStats.load(run / "norm_stats.json")
+    targets = val_set.targets()
+    cached = SplitData(targets, stats, features=[val_global], local_features=[val_local])
+    online = SplitData(targets, stats, frames=[SplitFrames([f for f, _ in sources[0]])])
+    from_cache = split_loss(LossModule(policy.model), cached, 16)["loss"]
+    in_step = split_loss(LossModule(policy.model, policy.backbone, policy.roi), online, 16)
+    assert in_step["loss"] == pytest.approx(from_cache, rel=1e-2)
     # Closed-loop evaluation runs it as any run, and ships its locator to remote workers.
     controller, batch_size = make_controller(ControllerSpec("policy", str(run)), 1)
     [row] = run_rollouts(controller, [("standard", 100_000)], RolloutConfig(max_cycles=4), 1, None)

@@ -354,7 +354,6 @@ class RoiCropper(nn.Module):
 
 def cropper_of_run(run: Path, config: PolicyConfig, backbone: Backbone) -> RoiCropper:
     """A saved ROI run's crop pass, with the locator it copied (``run/locator/``)."""
-    check_roi_config(config)
     return RoiCropper(config, read_locator_copy(run, backbone), backbone, roi_backbone_for(config))
 
 
