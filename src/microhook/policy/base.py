@@ -3,8 +3,9 @@ raw-feature ACT baselines and HLF), shaped like LeRobot's ``PreTrainedPolicy``:
 
 * ``forward(batch) -> (loss, logs)``: the training loss on a batch of cached backbone
   features and normalised targets;
-* ``predict_action_chunk(features, stage) -> ModelOutput``: normalised chunks for a batch
-  of feature maps, with what there is to visualise.
+* ``predict_action_chunk(features, stage, local_features) -> ModelOutput``: normalised
+  chunks for a batch of feature maps (and, with ``local_source: "roi"``, the ROI crop's
+  maps), with what there is to visualise.
 
 The trainer and the inference ``Policy`` (backbone + model + normalisation, which is the
 closed-loop ``microhook.control.Controller``) call these two methods only, whatever the
