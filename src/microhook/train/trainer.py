@@ -557,9 +557,11 @@ def _initial_weights(
     return load_file(weights), "sha256:" + file_sha256(weights), backbone
 
 
-def _splits(
+def training_splits(
     config: PolicyConfig, data: Path, val_episodes: int
 ) -> tuple[EpisodeDataset, EpisodeDataset]:
+    """The (train, val) splits of ``data`` that ``train`` uses for ``config``: the last
+    ``val_episodes`` usable episodes by file name are the validation split."""
     dataset_config = DatasetConfig(chunk=config.chunk, rho=config.rho_um, val_episodes=val_episodes)
     return (
         EpisodeDataset(data, "train", dataset_config),
@@ -579,7 +581,7 @@ def prepare_features(
     """Fill the feature cache with everything ``train`` will read for ``config`` on
     ``data`` (so several trainings on one backbone can then run side by side); returns
     the seconds spent (a few, for hashing the episodes, when all is cached already)."""
-    train_set, val_set = _splits(config, data, val_episodes)
+    train_set, val_set = training_splits(config, data, val_episodes)
     start = time.perf_counter()
     sources = feature_sources(train_set, val_set, config.augment_copies, config.seed)
     backbone = backbone_for(config).to(resolve_device(device))
@@ -673,7 +675,7 @@ def train(
     cache = cache or FeatureCache()
     torch.manual_seed(config.seed)
 
-    train_set, val_set = _splits(config, data, val_episodes)
+    train_set, val_set = training_splits(config, data, val_episodes)
     initial = _initial_weights(Path(init_from), config) if init_from is not None else None
     if initial is not None:
         stats = NormStats.load(Path(init_from) / "norm_stats.json")
