@@ -15,6 +15,7 @@ SUBCOMMANDS: list[str] = [
     "microhook.data.cli",
     "microhook.evaluate.cli",
     "microhook.evaluate.view",
+    "microhook.evaluate.diagnose",
     "microhook.reproduce",
     "microhook.bench",
 ]
