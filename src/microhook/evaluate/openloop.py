@@ -474,9 +474,10 @@ def _number(value: float | None, digits: int = 2, sign: bool = False) -> str:
 
 def format_table(report: dict[str, Any]) -> str:
     """The summary as a short plain-text table."""
+    count = report["val_episodes"]
     lines = [
         f"open-loop screen of {report['run']} ({report['method']}, {report['checkpoint']}) "
-        f"on {report['val_episodes']} validation episodes of {report['data']}",
+        f"on {count} validation episode{'s' if count > 1 else ''} of {report['data']}",
         f"switch to threading: lag = policy - demonstration (cycles; late: > "
         f"{report['late_cycles']}); thread step {report['thread_step_um']:.1f} um",
         f"  {'from':<10}{'median lag':>11}{'early':>7}{'on time':>9}{'late':>6}{'never':>7}",
