@@ -23,15 +23,21 @@ from microhook.evaluate.openloop import (
     data_directory,
     predict,
     screen,
+    teacher_forced,
     thread_steps,
 )
+from microhook.policy.backbones import backbone_for
 from microhook.policy.base import ModelOutput, PolicyModel
+from microhook.policy.configuration_microhook import PolicyConfig
 from microhook.policy.inference import Policy
+from microhook.policy.roi import training_cropper
 from microhook.policy.untrained import throwaway_run
 from microhook.sim.geometry import rotation_camera_from_robot
 from microhook.train.trainer import SplitFrames, cached_features, feature_sources, training_splits
 
 R_CR = rotation_camera_from_robot(np.deg2rad(30.0))
+TINY_RUN = {"dim": 32, "feedforward": 64, "heads": 4, "input_size": 112}
+"""The cpu preset's MicroHookACT, narrow, on the ViT at 112 px (8x8 tokens)."""
 EXECUTED = 2
 
 
@@ -203,12 +209,15 @@ class StandIn(PolicyModel):
         self.chunks = torch.as_tensor(chunks, dtype=torch.float32)
         self.stages = None if stages is None else torch.as_tensor(stages)
         self.given = []
+        self.local_rows = []
 
     def forward(self, batch):
         raise NotImplementedError
 
-    def predict_action_chunk(self, features, stage=None):
+    def predict_action_chunk(self, features, stage=None, local_features=None):
         rows = features[:, 0, 0, 0].long()
+        if local_features is not None:
+            self.local_rows.append(local_features[:, 0, 0, 0].long() - 100)
         if self.stages is None:
             return ModelOutput(self.chunks[rows], progress=rows.float())
         self.given.append(None if stage is None else stage.clone())
@@ -227,6 +236,10 @@ def test_predict_denormalises_every_row_and_carries_hlfs_stage_along_each_episod
     np.testing.assert_allclose(out.chunks, moves, rtol=1e-5, atol=1e-4)
     np.testing.assert_array_equal(out.progress, np.arange(7))
     assert out.stage is None
+    # A ROI run's crop maps reach the model row by row with the frames' own.
+    cpu = torch.device("cpu")
+    predict(model, stats, features, episode, cpu, batch_size=3, local_features=features + 100)
+    np.testing.assert_array_equal(torch.cat(model.local_rows).numpy(), np.arange(7))
     hlf = StandIn(stats.normalize_actions(moves), stages=[0, 2, 1, 0, 1, 0, 2])
     out = predict(hlf, stats, features, episode, torch.device("cpu"), batch_size=3)
     np.testing.assert_array_equal(out.stage, [0, 2, 2, 2, 1, 1, 2])
@@ -236,9 +249,7 @@ def test_predict_denormalises_every_row_and_carries_hlfs_stage_along_each_episod
 @pytest.fixture(scope="module")
 def tiny_run(demos, tmp_path_factory):
     """An untrained MicroHookACT at 112 px as if trained on the first two takes."""
-    run = throwaway_run(
-        tmp_path_factory.mktemp("diagnose") / "run", dim=32, feedforward=64, heads=4, input_size=112
-    )
+    run = throwaway_run(tmp_path_factory.mktemp("diagnose") / "run", **TINY_RUN)
     set_trained(run, ("episode_0000.h5", "episode_0001.h5"))
     return run
 
@@ -278,6 +289,40 @@ def test_a_trained_backbone_computes_the_features_the_cache_holds(tiny_run, demo
     np.testing.assert_allclose(
         computed[rows].numpy(), cached[0][rows].astype(np.float32), atol=2e-2, rtol=2e-3
     )
+
+
+def policy_on_frames(run, demos, rows):
+    """The run's Policy on the validation frames ``rows``, one call each (closed-loop's
+    path: the backbone, and a ROI run's crop pass, on the frame itself)."""
+    policy = Policy.load(run)
+    val_set = EpisodeDataset(demos, "val", DatasetConfig(val_episodes=1))
+    return [policy.predict_action_chunk({"image": val_set.frame(int(r))}) for r in rows]
+
+
+def test_the_screen_runs_the_policy_on_the_frames_it_names(tiny_run, demos):
+    _, predictions, record = teacher_forced(tiny_run, demos)
+    assert record["features"]["from"] == "feature cache"
+    rows = np.array([0, 40, len(predictions.chunks) - 1])
+    for row, out in zip(rows, policy_on_frames(tiny_run, demos, rows), strict=True):
+        # The cache holds float16 features.
+        np.testing.assert_allclose(predictions.chunks[row], out.chunk, atol=0.05, rtol=0.02)
+        assert predictions.progress[row] == pytest.approx(out.progress, abs=0.02)
+
+
+@pytest.mark.slow
+def test_a_roi_run_is_screened_on_the_crops_it_trained_on(tiny_run, demos, tmp_path):
+    locator = shutil.copytree(tiny_run, tmp_path / "locator")
+    config = PolicyConfig.load(locator / "config.json")
+    (locator / "backbone.json").write_text(json.dumps(backbone_for(config).describe()))
+    roi = {"local_source": "roi", "roi_locator": str(locator), "roi_crop_px": 56}
+    run = throwaway_run(tmp_path / "roi", **TINY_RUN, **roi)
+    training_cropper(PolicyConfig.load(run / "config.json"), backbone_for(config), run)
+    set_trained(run, ("episode_0000.h5", "episode_0001.h5"))
+    _, predictions, record = teacher_forced(run, demos)
+    assert record["features"]["local_features"] == "ROI crops, feature cache"
+    rows = np.array([10, len(predictions.chunks) - 10])
+    for row, out in zip(rows, policy_on_frames(run, demos, rows), strict=True):
+        np.testing.assert_allclose(predictions.chunks[row], out.chunk, atol=0.05, rtol=0.02)
 
 
 def refused(capsys, *argv):

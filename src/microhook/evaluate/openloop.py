@@ -4,7 +4,8 @@ threading and the in-plane response, teacher-forced on the demonstrations' own f
 This module owns the screen: finding a run's validation episodes (the trainer's split,
 checked against the training episodes the run's ``norm_stats.json`` lists), running the
 policy model on every one of their frames (features from the feature cache, the
-backbone where it has none, and a trained backbone always), the metrics, the JSON
+backbone where it has none, and a trained backbone always; a ROI run's crops as its
+training cached them), the metrics, the JSON
 summary and its table. ``microhook diagnose open-loop`` (``evaluate/diagnose.py``) is
 its command; ``docs/evaluation.md`` ("Open-loop screening") says how to read it.
 
@@ -61,6 +62,7 @@ from microhook.train.trainer import (
     SplitFrames,
     cached_features,
     feature_sources,
+    roi_cached_features,
     training_splits,
 )
 
@@ -144,8 +146,11 @@ def predict(
     device: torch.device,
     precision: Precision = "fp32",
     batch_size: int = 64,
+    local_features: Features | None = None,
 ) -> Predictions:
-    """The model's chunks (denormalised to um) and progress on every row of ``features``.
+    """The model's chunks (denormalised to um) and progress on every row of ``features``
+    (with ``local_features``, the same rows' ROI crop maps of a ``local_source: "roi"``
+    run).
 
     A model with stages (HLF) is run twice: once for the selector's choice on each frame,
     then with each frame's stage the latest chosen so far in its ``episode``, the stage a
@@ -158,8 +163,11 @@ def predict(
             rows = np.arange(start, min(start + batch_size, len(features)))
             x = torch.as_tensor(features[rows]).to(device).float()
             given = None if stage is None else torch.from_numpy(stage[rows]).to(device)
+            local = None
+            if local_features is not None:
+                local = torch.as_tensor(local_features[rows]).to(device).float()
             with autocast(device, precision):
-                out = model.predict_action_chunk(x, given)
+                out = model.predict_action_chunk(x, given, local)
             chunks.append(out.chunk.float().cpu().numpy().astype(np.float64))
             for name in extra:
                 value = getattr(out, name)
@@ -413,7 +421,7 @@ def validation_split(
     return val_set, val_episodes
 
 
-def open_loop(
+def teacher_forced(
     run: Path,
     data: Path | None = None,
     *,
@@ -423,9 +431,10 @@ def open_loop(
     precision: str = "auto",
     cache: FeatureCache | None = None,
     progress: bool = False,
-) -> dict[str, Any]:
-    """The open-loop screen of ``run``'s ``checkpoint`` on its validation episodes of
-    ``data`` (see :func:`data_directory`, :func:`validation_split`)."""
+) -> tuple[Demonstrations, Predictions, dict[str, Any]]:
+    """``run``'s ``checkpoint`` on every frame of its validation episodes of ``data`` (see
+    :func:`data_directory`, :func:`validation_split`): the episodes, the predictions and
+    a record of what was run."""
     run = Path(run)
     if not (run / "config.json").is_file():
         raise FileNotFoundError(f"{run}: not a training run (no {run / 'config.json'})")
@@ -436,14 +445,20 @@ def open_loop(
     demos = Demonstrations.from_split(val_set)
     sources = feature_sources(val_set, val_set, 0, config.seed)[-1]
     features: Features
+    local: Features | None = None
     if config.learnable_backbone:
         features = BackboneFeatures(SplitFrames([f for f, _ in sources]), policy)
-        origin = {"from": "trained backbone", "episodes_cached": 0}
+        origin: dict[str, Any] = {"from": "trained backbone", "episodes_cached": 0}
     else:
         cache = cache or FeatureCache()
         hits = sum(cache.open(cache.key(policy.backbone, *job)) is not None for job in sources)
-        features = cached_features(config, policy.backbone, [sources], cache, progress)[0]
+        cached = cached_features(config, policy.backbone, [sources], cache, progress)
+        features = cached[0]
         origin = {"from": "feature cache", "episodes_cached": hits}
+        if policy.roi is not None:
+            # A frozen backbone only (check_roi_config): the crops are cached like training's.
+            local = roi_cached_features(config, policy.roi, [sources], cached, cache, progress)[0]
+            origin["local_features"] = "ROI crops, feature cache"
     predictions = predict(
         policy.model,
         policy.stats,
@@ -451,19 +466,27 @@ def open_loop(
         demos.targets["episode"],
         policy.device,
         policy.precision,
+        local_features=local,
     )
     if isinstance(features, BackboneFeatures):
         features.frames.close()
     val_set.close()
-    return {
+    record = {
         "run": str(run),
         "checkpoint": checkpoint,
         "method": config.method,
         "data": str(data),
         "val_episodes": val_count,
+        "executed_steps": config.executed_steps,
         "features": origin,
-        **screen(demos, predictions, config.executed_steps),
     }
+    return demos, predictions, record
+
+
+def open_loop(run: Path, data: Path | None = None, **options: Any) -> dict[str, Any]:
+    """The open-loop screen of a run (the options of :func:`teacher_forced`)."""
+    demos, predictions, record = teacher_forced(run, data, **options)
+    return {**record, **screen(demos, predictions, record["executed_steps"])}
 
 
 def _number(value: float | None, digits: int = 2, sign: bool = False) -> str:
