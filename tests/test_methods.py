@@ -35,8 +35,12 @@ CONFIGS = {
     ("paper", "microact3d"): ("microact3d", *PAPER_CNN),
     ("paper", "hlf"): ("hlf", *PAPER_VIT),
     ("paper", "microhookact_cnn"): ("microhookact", *PAPER_CNN),
+    ("cpu", "microhookact_t"): ("microhookact", *CPU_VIT),
+    ("paper", "microhookact_t"): ("microhookact", *PAPER_VIT),
 }
-"""What ``microhook reproduce`` trained before the methods had a registry."""
+"""What ``microhook reproduce`` trained before the methods had a registry, and the methods
+beyond the paper (``microhookact_t``: MicroHookACT with the previous frame, whose
+``previous_frame_gap`` ``tests/test_previous_frame.py`` pins)."""
 
 
 def test_every_registered_method_is_pinned_in_every_preset():

@@ -3,8 +3,9 @@ raw-feature ACT baselines and HLF), shaped like LeRobot's ``PreTrainedPolicy``:
 
 * ``forward(batch) -> (loss, logs)``: the training loss on a batch of cached backbone
   features and normalised targets;
-* ``predict_action_chunk(features, stage) -> ModelOutput``: normalised chunks for a batch
-  of feature maps, with what there is to visualise.
+* ``predict_action_chunk(features, stage, previous) -> ModelOutput``: normalised chunks
+  for a batch of feature maps (and, for a model with a ``previous_frame_gap``, the maps
+  of the earlier frames), with what there is to visualise.
 
 The trainer and the inference ``Policy`` (backbone + model + normalisation, which is the
 closed-loop ``microhook.control.Controller``) call these two methods only, whatever the
@@ -24,7 +25,9 @@ from microhook.policy.configuration_microhook import PolicyConfig
 Batch = dict[str, torch.Tensor]
 """A training batch: ``features`` (B, C, H, W) float32, ``actions`` (B, k, 3) normalised
 chunks, ``mask`` (B, k) bool (valid steps), ``progress`` (B,) eq. 6 labels, ``stage`` (B,)
-int64 (0 coarse alignment, 1 fine alignment, 2 threading)."""
+int64 (0 coarse alignment, 1 fine alignment, 2 threading); for a model whose config has a
+``previous_frame_gap``, also ``previous_features`` (B, C, H, W): the map of the frame that
+many cycles earlier in the same episode (clamped to its first frame)."""
 
 
 @dataclass
@@ -65,7 +68,12 @@ class PolicyModel(nn.Module, ABC):
 
     @abstractmethod
     def predict_action_chunk(
-        self, features: torch.Tensor, stage: torch.Tensor | None = None
+        self,
+        features: torch.Tensor,
+        stage: torch.Tensor | None = None,
+        previous: torch.Tensor | None = None,
     ) -> ModelOutput:
         """Chunks for (B, C, H, W) ``features``. ``stage`` is each row's stage so far
-        (B,) int64 (HLF only; None: 0); other methods ignore it."""
+        (B,) int64 (HLF only; None: 0); other methods ignore it. ``previous`` is the map
+        of each row's frame ``config.previous_frame_gap`` cycles earlier (models with a
+        gap only; the others ignore it)."""

@@ -43,6 +43,13 @@ class PolicyConfig:
     """Backbone input side in px (None: preset default); the 384 px ROI is resized."""
     learnable_backbone: bool = False
     """Train the backbone too (no feature cache then)."""
+    previous_frame_gap: int = 0
+    """Cycles back to an earlier frame whose feature map the model reads too, as the
+    change H_t - H_{t-gap} beside H_t (0: none, as every method of the paper). The
+    ``microhookact_t`` method (ours, not the paper's) sets ``executed_steps``: the frame
+    of the previous policy call, whose features inference has already computed. Training
+    clamps t - gap to the episode's first frame, as inference does at a rollout's start
+    (docs/policy.md)."""
 
     # --- MicroHookACT visual module -----------------------------------------------------
     dim: int = 256
@@ -178,6 +185,7 @@ ADDED_FIELDS = (
     "switch_repeats",
     "switch_window",
     "ema_decay",
+    "previous_frame_gap",
 )
 """Fields added after config version 1; a config without them gets their default, which
 reproduces the older runs."""

@@ -114,7 +114,8 @@ def preset_flops(config: PolicyConfig, batch: int) -> dict[str, Any]:
     with torch.no_grad():
         # HLF: the selector, then one stage's policy (a call runs only the current stage's)
         stage = torch.zeros(1, dtype=torch.long)
-        head_call, _ = count_flops(lambda: model.predict_action_chunk(features, stage))
+        # a model with a previous_frame_gap reads the previous call's map, computed then
+        head_call, _ = count_flops(lambda: model.predict_action_chunk(features, stage, features))
 
     model.train().requires_grad_(True)
     generator = torch.Generator().manual_seed(config.seed)
@@ -132,12 +133,16 @@ def preset_flops(config: PolicyConfig, batch: int) -> dict[str, Any]:
                 "mask": mask,
                 "progress": progress,
                 "stage": stages,
+                "previous_features": batch_features,  # read by models with a gap only
             }
         )
         loss.backward()
 
     head_train, _ = count_flops(train_step)
     head_train_per_sample = head_train / batch
+    # A sample of a model with a previous_frame_gap is two frames wherever the backbone
+    # runs per sample; a policy call reuses the previous call's map.
+    frames = 2 if config.previous_frame_gap else 1
 
     flops: dict[str, Any] = {
         "backbone_forward_per_frame": backbone_total,
@@ -153,13 +158,14 @@ def preset_flops(config: PolicyConfig, batch: int) -> dict[str, Any]:
         def backbone_step() -> None:
             backbone(frame).sum().backward()
 
-        flops["backbone_train_per_sample"], _ = count_flops(backbone_step)
+        backbone_step_flops, _ = count_flops(backbone_step)
+        flops["backbone_train_per_sample"] = frames * backbone_step_flops
         flops["train_per_sample"] = head_train_per_sample + flops["backbone_train_per_sample"]
     else:
         # cached features: the backbone runs once per cached frame copy, not per sample;
-        # without a cache (online augmentation) each sample adds one backbone forward
+        # without a cache (online augmentation) each sample adds a backbone forward per frame
         flops["train_per_sample_cached"] = head_train_per_sample
-        flops["train_per_sample_uncached"] = head_train_per_sample + backbone_total
+        flops["train_per_sample_uncached"] = head_train_per_sample + frames * backbone_total
 
     tokens = _tokens(backbone)
     if isinstance(backbone, ViTBackbone):

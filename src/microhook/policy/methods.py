@@ -116,6 +116,16 @@ METHODS: tuple[MethodSpec, ...] = (
         preset_changes=CNN_BACKBONE,
         reproduce="table_ii",
     ),
+    MethodSpec(
+        "microhookact_t",
+        "Ours+prev. frame (MicroHookACT-T, not in the paper)",
+        model="microhookact",
+        # The frame of the previous policy call: its features are computed already.
+        preset_changes={
+            name: {"previous_frame_gap": config.executed_steps} for name, config in PRESETS.items()
+        },
+        reproduce="never",
+    ),
 )
 BY_NAME: dict[str, MethodSpec] = {m.name: m for m in METHODS}
 

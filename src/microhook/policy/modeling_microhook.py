@@ -11,6 +11,12 @@ Every method is "visual module -> ACT" with the same ACT configuration (paper II
 * ``hlf``: three such raw-feature ACT policies (coarse alignment, fine alignment,
   threading) trained on the stage-split data, and a stage selector.
 
+With ``previous_frame_gap`` > 0 (the ``microhookact_t`` method: ours, not the paper's)
+an ACT model reads the change of the frozen map since the frame that many cycles
+earlier too: its visual module gets ``[H_t, H_t - H_prev]`` stacked channel-wise, so only
+the first 1x1 projection widens and attention, ACGL crops and progress modulation run
+unchanged on the projected map (``ACTPolicyModel.visual_input``).
+
 Inputs are feature maps (B, C, H, W) from the (frozen, cached) backbone; actions are
 normalised chunks (B, k, 3). Each model is a ``policy.base.PolicyModel``; its loss
 (``forward``) is eq. 9: L1 + beta KL + gamma L2 progress.
@@ -160,6 +166,12 @@ class ACTPolicyModel(PolicyModel):
     def __init__(self, config: PolicyConfig, in_channels: int, grid: tuple[int, int]) -> None:
         super().__init__()
         self.config = config
+        if config.previous_frame_gap < 0:
+            raise ValueError(
+                f"config field 'previous_frame_gap': expected >= 0, got {config.previous_frame_gap}"
+            )
+        if config.previous_frame_gap:
+            in_channels *= 2  # visual_input stacks H_t and H_t - H_prev
         if config.method in ("microhookact", "microhookact_noadapt"):
             adaptive = config.method == "microhookact"
             self.visual: nn.Module = MicroHookVisual(config, in_channels, grid, adaptive)
@@ -173,17 +185,35 @@ class ACTPolicyModel(PolicyModel):
             )
         self.act = _act(config)
 
+    def visual_input(self, features: torch.Tensor, previous: torch.Tensor | None) -> torch.Tensor:
+        """The visual module's input: the map H_t, or with a ``previous_frame_gap``
+        ``[H_t, H_t - H_prev]`` channel-wise. The change rather than H_prev itself: the
+        motion cue the gap is for, and zero when nothing moved, so that on a still scene
+        the model is MicroHookACT on H_t with the first half of the projection."""
+        if not self.config.previous_frame_gap:
+            return features
+        if previous is None:
+            raise ValueError(
+                "previous: expected the feature map of the frame "
+                f"{self.config.previous_frame_gap} cycles earlier (config field "
+                "'previous_frame_gap'), got None"
+            )
+        return torch.cat([features, features - previous], dim=1)
+
     def predict_action_chunk(
-        self, features: torch.Tensor, stage: torch.Tensor | None = None
+        self,
+        features: torch.Tensor,
+        stage: torch.Tensor | None = None,
+        previous: torch.Tensor | None = None,
     ) -> ModelOutput:
-        visual = self.visual(features)
+        visual = self.visual(self.visual_input(features, previous))
         chunk, _, _ = self.act(visual.tokens)
         return ModelOutput(chunk, **_visual_fields(visual))
 
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
         """Eq. 9 on a batch of normalised chunks; returns (loss, its parts)."""
         actions, mask = batch["actions"], batch["mask"]
-        visual = self.visual(batch["features"])
+        visual = self.visual(self.visual_input(batch["features"], batch.get("previous_features")))
         chunk, mu, logvar = self.act(visual.tokens, actions, mask)
         valid = mask[..., None].to(chunk.dtype)
         l1 = (torch.abs(chunk - actions) * valid).sum() / (valid.sum() * actions.shape[-1]).clamp(
@@ -208,6 +238,11 @@ class HLFModel(PolicyModel):
 
     def __init__(self, config: PolicyConfig, in_channels: int, grid: tuple[int, int]) -> None:
         super().__init__()
+        if config.previous_frame_gap:
+            raise ValueError(
+                "config field 'previous_frame_gap': expected 0 for HLF (its selector reads "
+                f"one frame), got {config.previous_frame_gap}"
+            )
         self.config = config
         self.stages = nn.ModuleList(
             ACTPolicyModel(config.replace(method="dinov3act"), in_channels, grid)
@@ -225,7 +260,10 @@ class HLFModel(PolicyModel):
         )
 
     def predict_action_chunk(
-        self, features: torch.Tensor, stage: torch.Tensor | None = None
+        self,
+        features: torch.Tensor,
+        stage: torch.Tensor | None = None,
+        previous: torch.Tensor | None = None,
     ) -> ModelOutput:
         """Each row's chunk from the policy of its stage: the later of the one it had
         (``stage``, default 0) and the selector's choice."""
