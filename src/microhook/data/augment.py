@@ -79,10 +79,20 @@ def augment(image: np.ndarray, spec: AugmentSpec, rng: np.random.Generator) -> n
 
 
 class AugmentedFrames:
-    """Copy ``copy`` (>= 1) of a frames source, each frame augmented deterministically."""
+    """Copy ``copy`` (>= 1) of a frames source, each frame augmented deterministically.
 
-    def __init__(self, base: Any, spec: AugmentSpec, copy: int, seed: int = 0) -> None:
+    With ``previous_gap`` g > 0 it is the copy's previous frames instead: frame i is the
+    source's frame max(i - g, 0) under frame i's transform, so that it differs from frame
+    i of the copy only by what changed in the scene (a model that reads the change since
+    an earlier frame trains on it, ``train.trainer.feature_sources``)."""
+
+    def __init__(
+        self, base: Any, spec: AugmentSpec, copy: int, seed: int = 0, previous_gap: int = 0
+    ) -> None:
+        if previous_gap < 0:
+            raise ValueError(f"previous_gap: expected >= 0, got {previous_gap}")
         self.base, self.spec, self.copy, self.seed = base, spec, copy, seed
+        self.previous_gap = previous_gap
 
     def __len__(self) -> int:
         return len(self.base)
@@ -91,10 +101,13 @@ class AugmentedFrames:
         return self.base.content_hash()
 
     def key_extra(self) -> dict[str, Any]:
-        return {"augment": self.spec.as_dict(), "copy": self.copy, "seed": self.seed}
+        extra = {"augment": self.spec.as_dict(), "copy": self.copy, "seed": self.seed}
+        if self.previous_gap:  # absent otherwise: the copies' cache keys stay as they were
+            extra["previous_gap"] = self.previous_gap
+        return extra
 
     def __getitem__(self, index: int) -> np.ndarray:
         # The source's hash in the seed: frame t of two episodes gets different draws.
         stream = int(self.base.content_hash()[:15], 16)
         rng = np.random.default_rng([self.seed, self.copy, stream, index])
-        return augment(self.base[index], self.spec, rng)
+        return augment(self.base[max(index - self.previous_gap, 0)], self.spec, rng)

@@ -48,6 +48,7 @@ from microhook.devices import Precision, autocast, resolve_device, resolve_preci
 from microhook.files import atomic_directory, write_text_atomic
 from microhook.policy.backbones import Backbone, backbone_for
 from microhook.policy.backbones.base import file_sha256
+from microhook.policy.base import PolicyModel
 from microhook.policy.configuration_microhook import PolicyConfig
 from microhook.policy.modeling_microhook import build_model
 from microhook.train import distributed
@@ -95,17 +96,29 @@ FeatureArray = np.ndarray | ConcatenatedFeatures
 
 
 def feature_sources(
-    train_set: EpisodeDataset, val_set: EpisodeDataset, copies: int, seed: int
+    train_set: EpisodeDataset,
+    val_set: EpisodeDataset,
+    copies: int,
+    seed: int,
+    previous_gap: int = 0,
 ) -> list[list[Source]]:
     """Per episode, the sources of the clean training frames, of each of their ``copies``
     augmented copies, and of the clean validation frames, in that order: one list per
-    feature array that training reads."""
+    feature array that training reads. With a ``previous_gap`` (a model that reads an
+    earlier frame), then one list per augmented copy of its paired previous frames:
+    frame t - gap under frame t's transform, so that the change between the two is the
+    scene's, not the augmentation's (the clean copies' previous frames are their own
+    rows)."""
     clean = [EpisodeFrames(path) for path in train_set.episodes]
     arrays: list[list[Source]] = [[(frames, {"augment": None}) for frames in clean]]
     for c in range(1, copies + 1):
         augmented = [AugmentedFrames(frames, AugmentSpec(), c, seed) for frames in clean]
         arrays.append([(frames, frames.key_extra()) for frames in augmented])
     arrays.append([(EpisodeFrames(path), {"augment": None}) for path in val_set.episodes])
+    if previous_gap:
+        for c in range(1, copies + 1):
+            paired = [AugmentedFrames(f, AugmentSpec(), c, seed, previous_gap) for f in clean]
+            arrays.append([(frames, frames.key_extra()) for frames in paired])
     return arrays
 
 
@@ -183,6 +196,10 @@ class Batch:
     stage: torch.Tensor
     features: torch.Tensor | None = None
     images: torch.Tensor | None = None
+    previous_features: torch.Tensor | None = None
+    """The previous frames' features (a model with a ``previous_frame_gap``), or None
+    while ``previous_images`` still have to go through the backbone (or none is read)."""
+    previous_images: torch.Tensor | None = None
 
     def to(self, device: torch.device) -> Batch:
         # Pinned host memory copies asynchronously to a GPU; on a CPU .to() is a no-op.
@@ -198,6 +215,8 @@ class Batch:
             stage=move(self.stage),  # type: ignore[arg-type]
             features=move(self.features),
             images=move(self.images),
+            previous_features=move(self.previous_features),
+            previous_images=move(self.previous_images),
         )
 
 
@@ -241,10 +260,38 @@ def stack_features(arrays: list[FeatureArray]) -> torch.Tensor:
     return out
 
 
+def previous_rows(targets: dict[str, np.ndarray], gap: int) -> np.ndarray:
+    """For every row of a split's targets, the row of frame t - ``gap`` of the same
+    episode, clamped to its first frame (rows run through each episode's frames in
+    order, as ``EpisodeDataset.targets`` gives them)."""
+    for name in ("episode", "frame"):
+        if name not in targets:
+            raise ValueError(
+                f"targets: field {name!r} missing (a model with a previous_frame_gap needs "
+                "each row's episode and frame, as EpisodeDataset.targets gives them)"
+            )
+    episode, frame = targets["episode"], targets["frame"]
+    rows = np.arange(len(frame)) - np.minimum(frame, gap)
+    in_order = np.array_equal(episode[rows], episode) and np.array_equal(
+        frame[rows], np.maximum(frame - gap, 0)
+    )
+    if not in_order:
+        raise ValueError(
+            "targets: fields 'episode' and 'frame': expected each episode's frames in "
+            "order from 0, as EpisodeDataset.targets gives them"
+        )
+    return rows
+
+
 class SplitData:
     """One split as tensors: the normalised targets (normalised once, not per batch) and
     the inputs, either every copy's cached features as one tensor or the frames the
-    backbone reads at each step."""
+    backbone reads at each step.
+
+    With a ``previous_gap`` (a model that reads an earlier frame) each row comes with its
+    previous frame's input too: copy 0's (clean) is its own row of frame t - gap of the
+    same episode (``previous_rows``), augmented copy c's is row t of ``previous[c - 1]``,
+    the previous frames under the transforms of copy c (``feature_sources``)."""
 
     def __init__(
         self,
@@ -252,6 +299,8 @@ class SplitData:
         stats: NormStats,
         features: list[FeatureArray] | None = None,
         frames: list[SplitFrames] | None = None,
+        previous_gap: int = 0,
+        previous: list[FeatureArray] | list[SplitFrames] | None = None,
     ) -> None:
         if (features is None) == (frames is None):
             raise ValueError("a split needs either its features or its frames")
@@ -260,9 +309,17 @@ class SplitData:
         self.progress = torch.from_numpy(targets["progress"])
         self.stage = torch.from_numpy(targets["stage"])
         self.n = len(self.progress)
-        self.features = stack_features(features) if features is not None else None
-        self.frames = frames
         self.copies = len(features) if features is not None else len(frames or [])
+        paired = list(previous or [])
+        if previous_gap and len(paired) != self.copies - 1:
+            raise ValueError(
+                f"previous: expected the previous frames of each of the {self.copies - 1} "
+                f"augmented copies, got {len(paired)}"
+            )
+        self.previous_rows = previous_rows(targets, previous_gap) if previous_gap else None
+        # Augmented copy c's previous frames are stored as copy self.copies + c - 1.
+        self.features = stack_features([*features, *paired]) if features is not None else None
+        self.frames = [*frames, *paired] if frames is not None else None
 
     def __len__(self) -> int:
         return self.n
@@ -272,17 +329,14 @@ class SplitData:
         order = np.argsort(rows)
         rows, copies = rows[order], copies[order]
         index = torch.from_numpy(rows)
-        features = images = None
-        if self.features is not None:
-            features = self.features[torch.from_numpy(copies * self.n + rows)].float()
-        else:
-            assert self.frames is not None
-            first = self.frames[0].read(rows[:1])
-            frames = np.empty((len(rows), *first.shape[1:]), dtype=np.uint8)
-            for c in np.unique(copies):
-                pick = copies == c
-                frames[pick] = self.frames[c].read(rows[pick])
-            images = torch.from_numpy(frames).permute(0, 3, 1, 2)
+        features, images = self._inputs(rows, copies)
+        previous_features = previous_images = None
+        if self.previous_rows is not None:
+            augmented = copies > 0
+            previous_features, previous_images = self._inputs(
+                np.where(augmented, rows, self.previous_rows[rows]),
+                np.where(augmented, self.copies + copies - 1, 0),
+            )
         return Batch(
             actions=self.actions[index],
             mask=self.mask[index],
@@ -290,7 +344,23 @@ class SplitData:
             stage=self.stage[index],
             features=features,
             images=images,
+            previous_features=previous_features,
+            previous_images=previous_images,
         )
+
+    def _inputs(
+        self, rows: np.ndarray, copies: np.ndarray
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """(features, None) of the rows, each from its copy, or (None, frames)."""
+        if self.features is not None:
+            return self.features[torch.from_numpy(copies * self.n + rows)].float(), None
+        assert self.frames is not None
+        first = self.frames[0].read(rows[:1])
+        frames = np.empty((len(rows), *first.shape[1:]), dtype=np.uint8)
+        for c in np.unique(copies):
+            pick = copies == c
+            frames[pick] = self.frames[c].read(rows[pick])
+        return None, torch.from_numpy(frames).permute(0, 3, 1, 2)
 
     def close(self) -> None:
         for frames in self.frames or []:
@@ -308,20 +378,26 @@ class LossModule(torch.nn.Module):
         self.backbone = backbone
 
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
-        features = batch.features
+        features, previous = batch.features, batch.previous_features
         if features is None:
             assert self.backbone is not None and batch.images is not None
+            images = batch.images
+            if batch.previous_images is not None:  # one backbone pass for both frames
+                images = torch.cat([images, batch.previous_images])
             with torch.set_grad_enabled(self.backbone.learnable and torch.is_grad_enabled()):
-                features = self.backbone(batch.images)
-        return self.model(
-            {
-                "features": features,
-                "actions": batch.actions,
-                "mask": batch.mask,
-                "progress": batch.progress,
-                "stage": batch.stage,
-            }
-        )
+                features = self.backbone(images)
+            if batch.previous_images is not None:
+                features, previous = features.split(len(batch.images))
+        inputs = {
+            "features": features,
+            "actions": batch.actions,
+            "mask": batch.mask,
+            "progress": batch.progress,
+            "stage": batch.stage,
+        }
+        if previous is not None:
+            inputs["previous_features"] = previous
+        return self.model(inputs)
 
 
 def epoch_order(
@@ -372,7 +448,7 @@ class TrainResult:
 
 
 def evaluate_loss(
-    model: torch.nn.Module,
+    model: PolicyModel,
     features: FeatureArray,
     targets: dict[str, np.ndarray],
     stats: NormStats,
@@ -382,7 +458,7 @@ def evaluate_loss(
     """Mean loss parts over a split of cached ``features``, or over its ``rows`` only
     (model in eval mode, fixed seed, on the CPU); an empty selection gives an empty
     dict."""
-    split = SplitData(targets, stats, features=[features])
+    split = SplitData(targets, stats, [features], previous_gap=model.config.previous_frame_gap)
     return split_loss(LossModule(model), split, batch_size, rows)
 
 
@@ -526,7 +602,9 @@ def prepare_features(
     the seconds spent (a few, for hashing the episodes, when all is cached already)."""
     train_set, val_set = _splits(config, data, val_episodes)
     start = time.perf_counter()
-    sources = feature_sources(train_set, val_set, config.augment_copies, config.seed)
+    sources = feature_sources(
+        train_set, val_set, config.augment_copies, config.seed, config.previous_frame_gap
+    )
     backbone = backbone_for(config).to(resolve_device(device))
     cached_features(config, backbone, sources, cache or FeatureCache(), progress)
     train_set.close()
@@ -628,21 +706,27 @@ def train(
     if ranks.is_main:
         write_text_atomic(run / "backbone.json", json.dumps(backbone.describe(), indent=2))
     start = time.perf_counter()
-    sources = feature_sources(train_set, val_set, config.augment_copies, config.seed)
+    gap = config.previous_frame_gap
+    sources = feature_sources(train_set, val_set, config.augment_copies, config.seed, gap)
     if in_step:
-        *train_frames, val_frames = (SplitFrames([f for f, _ in s]) for s in sources)
-        train_data = SplitData(train_targets, stats, frames=train_frames)
-        val_data = SplitData(val_targets, stats, frames=[val_frames])
+        inputs: list[Any] = [SplitFrames([f for f, _ in s]) for s in sources]
     else:
         # Rank 0 fills the cache; the others then only open its entries.
         if ranks.is_main:
-            features = cached_features(config, backbone, sources, cache, progress)
+            inputs = cached_features(config, backbone, sources, cache, progress)
         ranks.barrier()
         if not ranks.is_main:
-            features = cached_features(config, backbone, sources, cache, False)
-        *train_features, val_features = features
-        train_data = SplitData(train_targets, stats, features=train_features)
-        val_data = SplitData(val_targets, stats, features=[val_features])
+            inputs = cached_features(config, backbone, sources, cache, False)
+    # inputs: clean, augmented copies, val, then (with a gap) the copies' previous frames
+    kind, train_copies = ("frames" if in_step else "features"), 1 + config.augment_copies
+    train_data = SplitData(
+        train_targets,
+        stats,
+        previous_gap=gap,
+        previous=inputs[train_copies + 1 :],
+        **{kind: inputs[:train_copies]},
+    )
+    val_data = SplitData(val_targets, stats, previous_gap=gap, **{kind: [inputs[train_copies]]})
     feature_seconds = time.perf_counter() - start
     train_set.close()
     val_set.close()
