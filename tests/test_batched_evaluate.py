@@ -103,7 +103,11 @@ class Scripted(Controller):
     def __init__(self, job=None):
         super().__init__(executed_steps=2)
         self.calls = []
+        self.released = []
         self.job = job
+
+    def forget(self, rollout):
+        self.released.append(rollout)
 
     def predict_action_chunks(self, observations, rollouts):
         self.calls.append(list(rollouts))
@@ -135,6 +139,7 @@ def test_lockstep_envs_drop_out_when_done_and_free_their_slot():
     first = {i: next(n for n, rows in enumerate(controller.calls) if i in rows) for i in range(5)}
     last = {i: max(n for n, rows in enumerate(controller.calls) if i in rows) for i in range(5)}
     assert first[0] == first[1] == 0 and first[2] == last[0] + 1
+    assert sorted(controller.released) == list(range(5))  # each ended rollout's state freed
     with pytest.raises(ValueError, match="batch_size: expected at least 1"):
         rollout_batch(controller, jobs, 0, config)
 

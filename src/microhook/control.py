@@ -11,6 +11,8 @@ LeRobot's ``PreTrainedPolicy``:
   controller is called every ``executed_steps`` cycles and the first ``executed_steps``
   steps of its chunk are executed in between (no temporal ensembling, as the paper);
 * ``reset()``: start a new rollout (empties the queue and any per-rollout state);
+* ``release(rollout)``: a rollout has ended, its state may go (a policy that keeps
+  features per rollout would otherwise hold every finished rollout's);
 * ``predict_action_chunks(observations, rollouts)``: the batched form, one chunk per
   running rollout in one call; state is kept per rollout id, and the single-rollout
   methods are rollout ``0``.
@@ -69,6 +71,15 @@ class Controller(ABC):
 
     def start(self, rollout: int) -> None:  # noqa: B027 - a hook, empty by default
         """Per-rollout state to restart at ``reset`` (HLF's stage, the expert's memory)."""
+
+    def release(self, rollout: int = 0) -> None:
+        """Rollout ``rollout`` has ended: free its queue and per-rollout state (a later
+        ``reset`` starts it afresh)."""
+        self._queues.pop(rollout, None)
+        self.forget(rollout)
+
+    def forget(self, rollout: int) -> None:  # noqa: B027 - a hook, empty by default
+        """Drop the per-rollout state that ``start`` began."""
 
     def select_action(self, observation: Observation, rollout: int = 0) -> np.ndarray:
         """The (3,) move in {C} (um) to execute this cycle: the next step of the queued

@@ -163,6 +163,9 @@ class _TimedPolicy(Controller):
     def start(self, rollout: int) -> None:
         self.controller.reset(rollout)
 
+    def forget(self, rollout: int) -> None:
+        self.controller.release(rollout)
+
     def predict_action_chunks(
         self, observations: Sequence[Observation], rollouts: Sequence[int]
     ) -> list[ChunkOutput]:

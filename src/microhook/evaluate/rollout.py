@@ -323,5 +323,6 @@ def rollout_batch(
         for i, output in zip(ids, outputs, strict=True):
             if running[i].execute(output, threading_flag(controller, i, output)):
                 results[i] = finish(i, running.pop(i).finish())
+                controller.release(i)  # ids are job indices: never called again
         fill()
     return [results[i] for i in range(len(results))]

@@ -7,11 +7,17 @@ frozen backbone, the method's ``PolicyModel`` and the training split's normalisa
 runs on 384x384 RGB frames (``predict_action_chunks`` on the frames of several rollouts
 at once) and returns the action chunk in {C} (um, denormalised) with the object
 attention map, its centroid, the predicted progress and the modulation weights. HLF
-keeps each rollout's stage between calls (``reset()`` starts a new rollout).
+keeps each rollout's stage between calls, and a model with a ``previous_frame_gap``
+(``microhookact_t``) the backbone features of the rollout's last calls, whose frame it
+reads as the previous one: with ``executed_steps`` equal to the gap (as trained), those
+of the previous call, so the previous frame costs no backbone pass. ``reset()`` starts a
+new rollout; its first call reads its own frame as the previous one, as training clamps
+t - gap to the episode's first frame.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -73,6 +79,13 @@ class Policy(Controller):
             raise ValueError(
                 f"executed_steps: expected 1 to the chunk ({config.chunk}), got {steps}"
             )
+        gap = config.previous_frame_gap
+        if gap % steps:
+            raise ValueError(
+                f"executed_steps: expected a divisor of the run's previous_frame_gap ({gap}): "
+                f"the policy reads the frame {gap} cycles back, so that frame must have "
+                f"been a call's, got {steps}"
+            )
         super().__init__(steps)
         self.config = config
         self.device = resolve_device(device)
@@ -82,6 +95,11 @@ class Policy(Controller):
         self.stats = stats
         self.stages: dict[int, int] = {}
         """HLF's stage per rollout."""
+        self.previous_calls = gap // steps
+        """Calls back to the one whose frame is the previous frame (0: the model reads none)."""
+        self.history: dict[int, deque[torch.Tensor]] = {}
+        """Per rollout, the backbone features of its last ``previous_calls`` calls, oldest
+        first."""
 
     @classmethod
     def load(
@@ -130,6 +148,11 @@ class Policy(Controller):
 
     def start(self, rollout: int) -> None:
         self.stages[rollout] = 0
+        self.history.pop(rollout, None)
+
+    def forget(self, rollout: int) -> None:
+        self.stages.pop(rollout, None)
+        self.history.pop(rollout, None)
 
     def predict_action_chunks(
         self, observations: Sequence[Observation], rollouts: Sequence[int]
@@ -150,21 +173,37 @@ class Policy(Controller):
                     f"got {image.dtype} {image.shape}"
                 )
         stages = [self.stages.get(rollout, 0) for rollout in rollouts]
-        outputs = self._predict_images(np.stack(images), stages)
+        outputs = self._predict_images(np.stack(images), stages, rollouts)
         for rollout, output in zip(rollouts, outputs, strict=True):
             if output.stage is not None:
                 self.stages[rollout] = output.stage
         return outputs
 
     @torch.inference_mode()  # no autograd records nor version counters on the batch
-    def _predict_images(self, images: np.ndarray, stages: Sequence[int]) -> list[PolicyOutput]:
-        """The chunks for a checked uint8 (B, H, W, 3) batch of frames, row i from stage
-        ``stages[i]`` so far (HLF), each output's ``stage`` the one it moved to."""
+    def _predict_images(
+        self, images: np.ndarray, stages: Sequence[int], rollouts: Sequence[int]
+    ) -> list[PolicyOutput]:
+        """The chunks for a checked uint8 (B, H, W, 3) batch of frames, row i of rollout
+        ``rollouts[i]`` from stage ``stages[i]`` so far (HLF), each output's ``stage`` the
+        one it moved to."""
         x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).to(self.device)
         stage = torch.tensor(list(stages), dtype=torch.int64, device=self.device)
         with autocast(self.device, self.precision):
-            predicted = self.model.predict_action_chunk(self.backbone(x), stage)
+            features = self.backbone(x)
+            previous = self._previous(features, rollouts) if self.previous_calls else None
+            predicted = self.model.predict_action_chunk(features, stage, previous)
         return [self._row(predicted, i) for i in range(len(images))]
+
+    def _previous(self, features: torch.Tensor, rollouts: Sequence[int]) -> torch.Tensor:
+        """Each row's previous frame's features: those of its rollout's call
+        ``previous_calls`` back, or of its first call while there are fewer (its own at
+        the first); this call's are then kept for the calls to come."""
+        rows = []
+        for row, rollout in zip(features, rollouts, strict=True):
+            kept = self.history.setdefault(rollout, deque(maxlen=self.previous_calls))
+            rows.append(kept[0] if kept else row)
+            kept.append(row)
+        return torch.stack(rows)
 
     def _row(self, predicted: ModelOutput, i: int) -> PolicyOutput:
         chunk = self.stats.denormalize_actions(
