@@ -33,7 +33,13 @@ from microhook.policy.inference import Policy
 from microhook.policy.roi import training_cropper
 from microhook.policy.untrained import throwaway_run
 from microhook.sim.geometry import rotation_camera_from_robot
-from microhook.train.trainer import SplitFrames, cached_features, feature_sources, training_splits
+from microhook.train.trainer import (
+    SplitFrames,
+    cached_features,
+    feature_sources,
+    previous_rows,
+    training_splits,
+)
 
 R_CR = rotation_camera_from_robot(np.deg2rad(30.0))
 TINY_RUN = {"dim": 32, "feedforward": 64, "heads": 4, "input_size": 112}
@@ -210,14 +216,17 @@ class StandIn(PolicyModel):
         self.stages = None if stages is None else torch.as_tensor(stages)
         self.given = []
         self.local_rows = []
+        self.previous_rows = []
 
     def forward(self, batch):
         raise NotImplementedError
 
-    def predict_action_chunk(self, features, stage=None, local_features=None):
+    def predict_action_chunk(self, features, stage=None, *, previous=None, local_features=None):
         rows = features[:, 0, 0, 0].long()
         if local_features is not None:
             self.local_rows.append(local_features[:, 0, 0, 0].long() - 100)
+        if previous is not None:
+            self.previous_rows.append(previous[:, 0, 0, 0].long())
         if self.stages is None:
             return ModelOutput(self.chunks[rows], progress=rows.float())
         self.given.append(None if stage is None else stage.clone())
@@ -240,6 +249,11 @@ def test_predict_denormalises_every_row_and_carries_hlfs_stage_along_each_episod
     cpu = torch.device("cpu")
     predict(model, stats, features, episode, cpu, batch_size=3, local_features=features + 100)
     np.testing.assert_array_equal(torch.cat(model.local_rows).numpy(), np.arange(7))
+    # A run with a previous_frame_gap reads each row's previous frame, as training pairs
+    # them: frame t - 2 of the same episode, clamped to its first frame.
+    earlier = previous_rows({"episode": episode, "frame": np.array([0, 1, 2, 3, 0, 1, 2])}, 2)
+    predict(model, stats, features, episode, cpu, batch_size=3, previous=earlier)
+    np.testing.assert_array_equal(torch.cat(model.previous_rows).numpy(), [0, 0, 0, 1, 4, 4, 4])
     hlf = StandIn(stats.normalize_actions(moves), stages=[0, 2, 1, 0, 1, 0, 2])
     out = predict(hlf, stats, features, episode, torch.device("cpu"), batch_size=3)
     np.testing.assert_array_equal(out.stage, [0, 2, 2, 2, 1, 1, 2])
@@ -307,6 +321,24 @@ def test_the_screen_runs_the_policy_on_the_frames_it_names(tiny_run, demos):
         # The cache holds float16 features.
         np.testing.assert_allclose(predictions.chunks[row], out.chunk, atol=0.05, rtol=0.02)
         assert predictions.progress[row] == pytest.approx(out.progress, abs=0.02)
+
+
+def test_a_previous_frame_run_is_screened_on_the_frame_pairs_a_rollout_reads(demos, tmp_path):
+    run = throwaway_run(tmp_path / "temporal", **TINY_RUN, previous_frame_gap=EXECUTED)
+    set_trained(run, ("episode_0000.h5", "episode_0001.h5"))
+    _, predictions, record = teacher_forced(run, demos)
+    assert record["features"]["previous_frame"].startswith(f"frame t - {EXECUTED} ")
+    # A rollout calls the policy every executed_steps (= gap) cycles, from its first
+    # frame on, and each call reads the previous call's frame: the screen's rows 0, 2, 4.
+    rows = np.arange(0, 3 * EXECUTED, EXECUTED)
+    policy = Policy.load(run)
+    val_set = EpisodeDataset(demos, "val", DatasetConfig(val_episodes=1))
+    for row in rows:
+        out = policy.predict_action_chunk({"image": val_set.frame(int(row))})
+        np.testing.assert_allclose(predictions.chunks[row], out.chunk, atol=0.05, rtol=0.02)
+    # The same frames read as a still scene give other chunks: the pairing matters.
+    still = Policy.load(run).predict_action_chunk({"image": val_set.frame(int(rows[-1]))})
+    assert np.abs(still.chunk - predictions.chunks[rows[-1]]).max() > 0.05
 
 
 @pytest.mark.slow

@@ -199,6 +199,14 @@ def check_roi_config(config: PolicyConfig) -> None:
             f"config field 'backbone': local_source 'roi' runs a ViT at stride patch / 2; "
             f"expected one of {sorted(VIT_PRESETS)}, got {config.backbone!r}"
         )
+    if config.previous_frame_gap:
+        # The change H_t - H_prev widens the global map's projection, but the crop moves
+        # with the locator's peak, so no change of the crop's own map is defined.
+        raise ValueError(
+            "config fields 'local_source' and 'previous_frame_gap': local_source 'roi' "
+            f"expects previous_frame_gap 0 (a run reads one or the other), got "
+            f"{config.previous_frame_gap}"
+        )
     if config.learnable_backbone:
         raise ValueError(
             "config field 'learnable_backbone': expected false with local_source 'roi' "
