@@ -216,6 +216,9 @@ def test_roi_configs_that_cannot_work_are_refused_by_field():
     ):
         with pytest.raises(ValueError, match=f"'{field}'"):
             check_roi_config(config.replace(**changes))
+    # The crop moves with the locator's peak: no change of its map since a previous frame.
+    with pytest.raises(ValueError, match=r"'local_source' and 'previous_frame_gap'.* got 2"):
+        check_roi_config(config.replace(previous_frame_gap=2))
 
 
 # The trainer tests' tiny ViT (tests/test_train.py); the crop: 56 px at stride 7, 7x7 tokens.

@@ -5,9 +5,10 @@ This module owns the screen: finding a run's validation episodes (the trainer's 
 checked against the training episodes the run's ``norm_stats.json`` lists), running the
 policy model on every one of their frames (features from the feature cache, the
 backbone where it has none, and a trained backbone always; a ROI run's crops as its
-training cached them), the metrics, the JSON
-summary and its table. ``microhook diagnose open-loop`` (``evaluate/diagnose.py``) is
-its command; ``docs/evaluation.md`` ("Open-loop screening") says how to read it.
+training cached them; a run with a ``previous_frame_gap`` also reads each frame's
+previous frame, as training pairs them), the metrics, the JSON summary and its table.
+``microhook diagnose open-loop`` (``evaluate/diagnose.py``) is its command;
+``docs/evaluation.md`` ("Open-loop screening") says how to read it.
 
 Definitions (frames are control cycles, 150 ms apart):
 
@@ -62,6 +63,7 @@ from microhook.train.trainer import (
     SplitFrames,
     cached_features,
     feature_sources,
+    previous_rows,
     roi_cached_features,
     training_splits,
 )
@@ -147,10 +149,12 @@ def predict(
     precision: Precision = "fp32",
     batch_size: int = 64,
     local_features: Features | None = None,
+    previous: np.ndarray | None = None,
 ) -> Predictions:
     """The model's chunks (denormalised to um) and progress on every row of ``features``
     (with ``local_features``, the same rows' ROI crop maps of a ``local_source: "roi"``
-    run).
+    run; with ``previous``, each row's previous frame's row of ``features``, read by a
+    model with a ``previous_frame_gap``: ``train.trainer.previous_rows``).
 
     A model with stages (HLF) is run twice: once for the selector's choice on each frame,
     then with each frame's stage the latest chosen so far in its ``episode``, the stage a
@@ -163,11 +167,13 @@ def predict(
             rows = np.arange(start, min(start + batch_size, len(features)))
             x = torch.as_tensor(features[rows]).to(device).float()
             given = None if stage is None else torch.from_numpy(stage[rows]).to(device)
-            local = None
+            local = earlier = None
             if local_features is not None:
                 local = torch.as_tensor(local_features[rows]).to(device).float()
+            if previous is not None:
+                earlier = torch.as_tensor(features[previous[rows]]).to(device).float()
             with autocast(device, precision):
-                out = model.predict_action_chunk(x, given, local)
+                out = model.predict_action_chunk(x, given, previous=earlier, local_features=local)
             chunks.append(out.chunk.float().cpu().numpy().astype(np.float64))
             for name in extra:
                 value = getattr(out, name)
@@ -459,6 +465,12 @@ def teacher_forced(
             # A frozen backbone only (check_roi_config): the crops are cached like training's.
             local = roi_cached_features(config, policy.roi, [sources], cached, cache, progress)[0]
             origin["local_features"] = "ROI crops, feature cache"
+    gap = config.previous_frame_gap
+    earlier = None
+    if gap:
+        # Training's pairing on clean frames: frame t - gap of the episode, clamped to 0.
+        earlier = previous_rows(demos.targets, gap)
+        origin["previous_frame"] = f"frame t - {gap} of the episode (its first frame at most)"
     predictions = predict(
         policy.model,
         policy.stats,
@@ -467,6 +479,7 @@ def teacher_forced(
         policy.device,
         policy.precision,
         local_features=local,
+        previous=earlier,
     )
     if isinstance(features, BackboneFeatures):
         features.frames.close()

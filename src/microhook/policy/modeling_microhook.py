@@ -14,6 +14,13 @@ Every method is "visual module -> ACT" with the same ACT configuration (paper II
 * ``hlf``: three such raw-feature ACT policies (coarse alignment, fine alignment,
   threading) trained on the stage-split data, and a stage selector.
 
+With ``previous_frame_gap`` > 0 (the ``microhookact_t`` method: ours, not the paper's)
+an ACT model reads the change of the frozen map since the frame that many cycles
+earlier too: its visual module gets ``[H_t, H_t - H_prev]`` stacked channel-wise, so only
+the first 1x1 projection widens and attention, ACGL crops and progress modulation run
+unchanged on the projected map (``ACTPolicyModel.visual_input``). A ROI run
+(``local_source: "roi"``) reads no previous frame (``policy.roi.check_roi_config``).
+
 Inputs are feature maps (B, C, H, W) from the (frozen, cached) backbone; actions are
 normalised chunks (B, k, 3). Each model is a ``policy.base.PolicyModel``; its loss
 (``forward``) is eq. 9: L1 + beta KL + gamma L2 progress.
@@ -193,6 +200,12 @@ class ACTPolicyModel(PolicyModel):
     def __init__(self, config: PolicyConfig, in_channels: int, grid: tuple[int, int]) -> None:
         super().__init__()
         self.config = config
+        if config.previous_frame_gap < 0:
+            raise ValueError(
+                f"config field 'previous_frame_gap': expected >= 0, got {config.previous_frame_gap}"
+            )
+        if config.previous_frame_gap:
+            in_channels *= 2  # visual_input stacks H_t and H_t - H_prev
         if config.method in MICROHOOK_METHODS:
             adaptive = config.method == "microhookact"
             self.visual: nn.Module = MicroHookVisual(config, in_channels, grid, adaptive)
@@ -206,25 +219,51 @@ class ACTPolicyModel(PolicyModel):
             )
         self.act = _act(config)
 
-    def _visual(self, features: torch.Tensor, local_features: torch.Tensor | None) -> VisualOutput:
+    def visual_input(self, features: torch.Tensor, previous: torch.Tensor | None) -> torch.Tensor:
+        """The visual module's input: the map H_t, or with a ``previous_frame_gap``
+        ``[H_t, H_t - H_prev]`` channel-wise. The change rather than H_prev itself: the
+        motion cue the gap is for, and zero when nothing moved, so that on a still scene
+        the model is MicroHookACT on H_t with the first half of the projection."""
+        if not self.config.previous_frame_gap:
+            return features
+        if previous is None:
+            raise ValueError(
+                "previous: expected the feature map of the frame "
+                f"{self.config.previous_frame_gap} cycles earlier (config field "
+                "'previous_frame_gap'), got None"
+            )
+        return torch.cat([features, features - previous], dim=1)
+
+    def _visual(
+        self,
+        features: torch.Tensor,
+        previous: torch.Tensor | None,
+        local_features: torch.Tensor | None,
+    ) -> VisualOutput:
+        """The visual module's output; only MicroHookACT's reads a ROI crop's map."""
+        visual_input = self.visual_input(features, previous)
         if local_features is None:
-            return self.visual(features)
-        return self.visual(features, local_features)
+            return self.visual(visual_input)
+        return self.visual(visual_input, local_features)
 
     def predict_action_chunk(
         self,
         features: torch.Tensor,
         stage: torch.Tensor | None = None,
+        *,
+        previous: torch.Tensor | None = None,
         local_features: torch.Tensor | None = None,
     ) -> ModelOutput:
-        visual = self._visual(features, local_features)
+        visual = self._visual(features, previous, local_features)
         chunk, _, _ = self.act(visual.tokens)
         return ModelOutput(chunk, **_visual_fields(visual))
 
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
         """Eq. 9 on a batch of normalised chunks; returns (loss, its parts)."""
         actions, mask = batch["actions"], batch["mask"]
-        visual = self._visual(batch["features"], batch.get("local_features"))
+        visual = self._visual(
+            batch["features"], batch.get("previous_features"), batch.get("local_features")
+        )
         chunk, mu, logvar = self.act(visual.tokens, actions, mask)
         valid = mask[..., None].to(chunk.dtype)
         l1 = (torch.abs(chunk - actions) * valid).sum() / (valid.sum() * actions.shape[-1]).clamp(
@@ -249,6 +288,11 @@ class HLFModel(PolicyModel):
 
     def __init__(self, config: PolicyConfig, in_channels: int, grid: tuple[int, int]) -> None:
         super().__init__()
+        if config.previous_frame_gap:
+            raise ValueError(
+                "config field 'previous_frame_gap': expected 0 for HLF (its selector reads "
+                f"one frame), got {config.previous_frame_gap}"
+            )
         self.config = config
         self.stages = nn.ModuleList(
             ACTPolicyModel(config.replace(method="dinov3act"), in_channels, grid)
@@ -269,6 +313,8 @@ class HLFModel(PolicyModel):
         self,
         features: torch.Tensor,
         stage: torch.Tensor | None = None,
+        *,
+        previous: torch.Tensor | None = None,
         local_features: torch.Tensor | None = None,
     ) -> ModelOutput:
         """Each row's chunk from the policy of its stage: the later of the one it had
