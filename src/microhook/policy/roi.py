@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from microhook.files import atomic_directory
 from microhook.policy.attention import ObjectAttention, attention_peak
-from microhook.policy.backbones import VIT_PRESETS, Backbone, build_backbone
+from microhook.policy.backbones import VIT_PRESETS, Backbone, backbone_for
 from microhook.policy.backbones.base import file_sha256
 from microhook.policy.configuration_microhook import PolicyConfig
 from microhook.policy.modeling_microhook import MICROHOOK_METHODS
@@ -232,14 +232,8 @@ def check_roi_config(config: PolicyConfig) -> None:
 
 def roi_backbone_for(config: PolicyConfig) -> Backbone:
     """The crop pass: the run's frozen ViT at stride patch / 2 on ``roi_crop_px``."""
-    return build_backbone(
-        config.backbone,
-        weights=config.backbone_weights,
-        random_weights=config.random_backbone,
-        block=config.backbone_block,
-        stride=roi_stride(config),
-        input_size=config.roi_crop_px,
-        seed=config.seed,
+    return backbone_for(
+        config.replace(backbone_stride=roi_stride(config), input_size=config.roi_crop_px)
     )
 
 
