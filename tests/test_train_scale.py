@@ -208,3 +208,15 @@ def test_bench_train_times_the_step_against_the_previous_one():
     assert result["mode"] == "step" and result["repeats"] == 2
     assert result["samples_per_s"] > 0 and result["previous_samples_per_s"] > 0
     assert result["speedup_median_of_pairs"] > 0
+
+
+def test_bench_builds_a_method_from_its_registry_entry():
+    from microhook.train.bench import bench_policy, bench_train
+
+    # MicroACT-3D runs on the preset's CNN (its registry entry), not on the ViT.
+    call = bench_policy(repeats=1, method="microact3d", device="cpu", precision="fp32")
+    assert call["backbone"] == "efficientnet_lite0" and call["grid"] == [7, 7]
+    step = bench_train(repeats=1, samples="32", method="microact3d", device="cpu", precision="fp32")
+    assert step["feature_shape"] == [1280, 7, 7]
+    with pytest.raises(ValueError, match="previous_frame_gap"):
+        bench_train(repeats=1, samples="32", method="microhookact_t", device="cpu")

@@ -23,7 +23,7 @@ from torch.optim.swa_utils import AveragedModel
 from microhook.data.dataset import NormStats
 from microhook.data.feature_cache import ConcatenatedFeatures
 from microhook.devices import describe, resolve_device, resolve_precision, synchronize
-from microhook.policy.configuration_microhook import preset
+from microhook.policy.methods import registered
 
 
 def bench_train(
@@ -50,7 +50,7 @@ def bench_train(
 
     threads = len(os.sched_getaffinity(0))
     torch.set_num_threads(threads)
-    config = preset(preset_name).replace(method=method)
+    config = registered(method).config(preset_name)
     if epochs is not None:
         config = config.replace(epochs=int(epochs))
     with tempfile.TemporaryDirectory() as tmp:
@@ -145,7 +145,14 @@ def bench_train_step(
     torch.set_num_threads(threads)
     target = resolve_device(device)
     numerics = resolve_precision(precision, target)
-    config = preset(preset_name).replace(method=method)
+    config = registered(method).config(preset_name)
+    if config.previous_frame_gap:
+        # Its rows pair with frames of the same episode, which the synthetic rows lack.
+        raise ValueError(
+            f"bench train: method {method!r} reads a previous frame (config field "
+            f"'previous_frame_gap' = {config.previous_frame_gap}), which the synthetic step "
+            "does not build; expected a single-frame method, or --option mode=full"
+        )
     if config.backbone in USER_WEIGHTS and config.backbone_weights is None:
         config = config.replace(random_backbone=True)
     backbone = backbone_for(config)
@@ -276,7 +283,7 @@ def bench_policy(
 
     threads = len(os.sched_getaffinity(0))
     torch.set_num_threads(threads)
-    config = preset(preset_name).replace(method=method)
+    config = registered(method).config(preset_name)
     if config.backbone in USER_WEIGHTS and config.backbone_weights is None:
         config = config.replace(random_backbone=True)
     backbone = backbone_for(config)
