@@ -13,6 +13,7 @@ import torch
 
 from microhook.cli import main
 from microhook.data.dataset import DatasetConfig, EpisodeDataset, NormStats
+from microhook.data.episode import read_episode
 from microhook.data.feature_cache import FeatureCache
 from microhook.data.targets import Stage
 from microhook.demo.expert import ExpertConfig
@@ -175,6 +176,49 @@ def test_a_policy_that_ignores_the_image_has_no_gain(demonstrations):
     assert fine["xy"]["gain"] == pytest.approx(0.0, abs=1e-9)
     assert fine["xy"]["correlation"] is None  # a constant has no correlation
     assert fine["xy"]["rms_um"] > 0.5
+
+
+def fine_rows(demonstrations):
+    t = demonstrations.targets
+    return np.flatnonzero((t["stage"] == Stage.FINE) & t["action_mask"][:, -1])
+
+
+def test_the_correction_of_a_copying_policy_is_the_demonstrations(demonstrations):
+    correction = screen(demonstrations, copied(demonstrations), EXECUTED)["summary"]["correction"]
+    assert correction["frames"] == len(fine_rows(demonstrations)) > 0
+    for move in ("executed", "chunk"):
+        assert correction[move]["policy"] == pytest.approx(correction[move]["demonstration"])
+    # The expert closes its in-plane offset: over a chunk it removes a part of it.
+    assert 0.0 < correction["chunk"]["demonstration"] < 1.5
+
+
+def test_a_policy_that_closes_a_share_of_the_offset_has_that_correction_gain(demonstrations):
+    predictions = copied(demonstrations)
+    rows = fine_rows(demonstrations)
+    offsets = demonstrations.offsets(rows)[:, :2]
+    predictions.chunks[rows, EXECUTED - 1, :2] = 0.25 * offsets + 3.0  # a bias is no gain
+    predictions.chunks[rows, -1, :2] = 0.8 * offsets
+    correction = screen(demonstrations, predictions, EXECUTED)["summary"]["correction"]
+    assert correction["executed"]["policy"] == pytest.approx(0.25)
+    assert correction["chunk"]["policy"] == pytest.approx(0.8)
+
+
+def test_a_policy_that_ignores_the_offset_has_no_correction_gain(demonstrations):
+    predictions = copied(demonstrations)
+    predictions.chunks[:] = demonstrations.targets["actions"].mean(axis=0)
+    correction = screen(demonstrations, predictions, EXECUTED)["summary"]["correction"]
+    assert correction["executed"]["policy"] == pytest.approx(0.0, abs=1e-9)
+    assert correction["chunk"]["policy"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_the_offsets_are_the_loop_seen_from_the_tip_in_the_camera_frame(demonstrations, demos):
+    t = demonstrations.targets
+    row = int(fine_rows(demonstrations)[0])
+    path = demos / demonstrations.names[int(t["episode"][row])]
+    ep = read_episode(path, images=False)
+    frame = int(t["frame"][row])
+    expected = ep.R_CR @ (ep.gt.loop_R[frame] - ep.gt.tip_R[frame])
+    np.testing.assert_allclose(demonstrations.offsets(np.array([row]))[0], expected)
 
 
 def test_only_the_experts_thread_step_is_a_thread_step():

@@ -38,6 +38,16 @@ Definitions (frames are control cycles, 150 ms apart):
   own mean (for x and y together: one slope for both axes), the correlation Pearson's
   (pooled the same way) and the error the root mean square of the move's difference
   (um; for x and y, of its in-plane length).
+* The **correction** asks whether the in-plane moves of fine alignment close the
+  needle's in-plane offset from the loop, ``R_CR (loop_R - tip_R)`` in C's x and y (the
+  episode's true positions). Its gain is the least-squares slope of a move on the offset
+  (both axes pooled, each about its own mean): the fraction of the offset that the move
+  removes, for the executed move and for the whole chunk, of the policy and of the
+  demonstration on the same frames. The response compares the policy with the
+  demonstration's realised moves, whose slips and waits no image predicts, so even a
+  perfect imitator has a response gain well under 1; the correction compares both with
+  what the image shows, so a policy that corrects as the demonstrator does has the
+  demonstration's correction gain.
 """
 
 from __future__ import annotations
@@ -88,18 +98,43 @@ class Demonstrations:
     """``EpisodeDataset.targets()``: per frame, ``actions`` (k, 3) in {C} (um),
     ``action_mask``, ``progress``, ``threading``, ``stage``, ``episode``, ``frame``."""
     R_CR: list[np.ndarray]
+    offsets_C: list[np.ndarray | None]
+    """Per episode, (T, 3): each frame's offset from the needle tip to the loop in {C}
+    (um), ``R_CR (loop_R - tip_R)`` from its simulator ground truth (None: a recording
+    without one, such as the rig's)."""
 
     @classmethod
     def from_split(cls, split: EpisodeDataset) -> Demonstrations:
+        episodes = [read_episode(path, images=False) for path in split.episodes]
         return cls(
             names=[path.name for path in split.episodes],
             targets=split.targets(),
-            R_CR=[read_episode(path, images=False).R_CR for path in split.episodes],
+            R_CR=[ep.R_CR for ep in episodes],
+            offsets_C=[
+                None if ep.gt is None else (ep.gt.loop_R - ep.gt.tip_R) @ ep.R_CR.T
+                for ep in episodes
+            ],
         )
+
+    def offsets(self, rows: np.ndarray) -> np.ndarray:
+        """(len(rows), 3) offsets from the tip to the loop in {C} (um) of sample rows, all
+        of episodes with ground truth."""
+        t = self.targets
+        by_episode = [self.offsets_C[e] for e in t["episode"][rows]]
+        if any(offsets is None for offsets in by_episode):
+            raise ValueError("rows: expected rows of episodes with simulator ground truth")
+        return np.array(
+            [offsets[f] for offsets, f in zip(by_episode, t["frame"][rows], strict=True)]
+        ).reshape(len(rows), 3)
 
     def rows(self, episode: int) -> np.ndarray:
         """The sample rows of episode ``episode``, in frame order."""
         return np.flatnonzero(self.targets["episode"] == episode)
+
+    def with_ground_truth(self, rows: np.ndarray) -> np.ndarray:
+        """The rows of ``rows`` whose episode has simulator ground truth."""
+        known = np.array([offsets is not None for offsets in self.offsets_C])
+        return rows[known[self.targets["episode"][rows]]]
 
 
 @dataclass
@@ -267,6 +302,36 @@ def _stage_response(
     return by_stage
 
 
+def slope(moves: np.ndarray, offsets: np.ndarray) -> float | None:
+    """Least-squares slope of (N, axes) moves on offsets, axes pooled, each about its own
+    mean; None when the offsets do not vary (or there are none)."""
+    if len(offsets) == 0:
+        return None
+    m = moves - moves.mean(axis=0)
+    o = offsets - offsets.mean(axis=0)
+    spread = float((o * o).sum())
+    return float((m * o).sum()) / spread if spread > 1e-12 * max(len(o), 1) else None
+
+
+def _correction(
+    demos: Demonstrations, predictions: Predictions, rows: np.ndarray, executed_steps: int
+) -> dict[str, Any]:
+    """The correction of fine alignment's in-plane offset (module docstring)."""
+    t = demos.targets
+    last = predictions.chunks.shape[1] - 1
+    picked = demos.with_ground_truth(
+        rows[(t["stage"][rows] == Stage.FINE) & t["action_mask"][rows, last]]
+    )
+    offsets = demos.offsets(picked)[:, :2]
+    result: dict[str, Any] = {"frames": len(picked)}
+    for name, step in (("executed", executed_steps - 1), ("chunk", last)):
+        result[name] = {
+            "policy": slope(predictions.chunks[picked, step, :2], offsets),
+            "demonstration": slope(t["actions"][picked, step, :2].astype(np.float64), offsets),
+        }
+    return result
+
+
 def _switch_sources(
     predictions: Predictions, R_CR: np.ndarray, rows: np.ndarray, thread_step_um: float
 ) -> dict[str, np.ndarray]:
@@ -314,6 +379,7 @@ def screen(demos: Demonstrations, predictions: Predictions, executed_steps: int)
                 "thread_steps_before_switch": int(threads[:demonstrated].sum()),
                 "thread_step_fraction_after_switch": float(after.mean()) if after.size else None,
                 "response": _stage_response(demos, predictions, rows, executed_steps),
+                "correction": _correction(demos, predictions, rows, executed_steps),
             }
         )
     every_row = np.arange(len(predictions.chunks))
@@ -327,6 +393,7 @@ def screen(demos: Demonstrations, predictions: Predictions, executed_steps: int)
             "response": _response_summary(
                 _stage_response(demos, predictions, every_row, executed_steps), episodes
             ),
+            "correction": _correction(demos, predictions, every_row, executed_steps),
         },
     }
 
@@ -541,4 +608,13 @@ def format_table(report: dict[str, Any]) -> str:
                 f"  {stage:<11}{axis:<6}{_number(r['gain']):>7}{_number(r['correlation']):>7}"
                 f"{_number(r['rms_um']):>8}{r['frames']:>8}"
             )
+    correction = report["summary"]["correction"]
+    lines += [
+        "correction: slope of fine alignment's in-plane move on the offset to the loop "
+        f"(1: closes it), {correction['frames']} frames",
+        f"  {'move':<10}{'policy':>8}{'demonstration':>15}",
+    ]
+    for move in ("executed", "chunk"):
+        c = correction[move]
+        lines.append(f"  {move:<10}{_number(c['policy']):>8}{_number(c['demonstration']):>15}")
     return "\n".join(lines)
