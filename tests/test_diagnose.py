@@ -179,8 +179,13 @@ def test_a_policy_that_ignores_the_image_has_no_gain(demonstrations):
 
 
 def fine_rows(demonstrations):
+    """The rows whose whole chunk is fine alignment: the 10th frame on is still in it."""
     t = demonstrations.targets
-    return np.flatnonzero((t["stage"] == Stage.FINE) & t["action_mask"][:, -1])
+    rows = np.flatnonzero(t["stage"] == Stage.FINE)
+    k = t["actions"].shape[1]
+    ahead = np.minimum(rows + k - 1, len(t["frame"]) - 1)
+    whole = (t["stage"][ahead] == Stage.FINE) & (t["frame"][ahead] == t["frame"][rows] + k - 1)
+    return rows[whole]
 
 
 def test_the_correction_of_a_copying_policy_is_the_demonstrations(demonstrations):

@@ -40,14 +40,15 @@ Definitions (frames are control cycles, 150 ms apart):
   (um; for x and y, of its in-plane length).
 * The **correction** asks whether the in-plane moves of fine alignment close the
   needle's in-plane offset from the loop, ``R_CR (loop_R - tip_R)`` in C's x and y (the
-  episode's true positions). Its gain is the least-squares slope of a move on the offset
-  (both axes pooled, each about its own mean): the fraction of the offset that the move
-  removes, for the executed move and for the whole chunk, of the policy and of the
-  demonstration on the same frames. The response compares the policy with the
-  demonstration's realised moves, whose slips and waits no image predicts, so even a
-  perfect imitator has a response gain well under 1; the correction compares both with
-  what the image shows, so a policy that corrects as the demonstrator does has the
-  demonstration's correction gain.
+  episode's true positions), on the frames whose chunk of k moves is all fine alignment
+  (the threading moves along R's Z have a component along C's y). Its gain is the
+  least-squares slope of a move on the offset (both axes pooled, each about its own
+  mean): the fraction of the offset that the move removes, for the executed move and
+  for the whole chunk, of the policy and of the demonstration on the same frames. The
+  response compares the policy with the demonstration's realised moves, whose slips and
+  press timing no image predicts, so a policy that copies the demonstrator's intent has
+  a response gain under 1; the correction compares both with what the image shows, so
+  such a policy has the demonstration's correction gain.
 """
 
 from __future__ import annotations
@@ -319,9 +320,16 @@ def _correction(
     """The correction of fine alignment's in-plane offset (module docstring)."""
     t = demos.targets
     last = predictions.chunks.shape[1] - 1
-    picked = demos.with_ground_truth(
-        rows[(t["stage"][rows] == Stage.FINE) & t["action_mask"][rows, last]]
+    # Frames whose whole chunk is fine alignment: the threading moves after t_thr go
+    # along R's Z, which has a component in C's y (the camera is tilted).
+    ahead = np.minimum(rows + last, len(t["frame"]) - 1)
+    whole = (
+        (t["stage"][rows] == Stage.FINE)
+        & (t["stage"][ahead] == Stage.FINE)
+        & (t["episode"][ahead] == t["episode"][rows])
+        & (t["frame"][ahead] == t["frame"][rows] + last)
     )
+    picked = demos.with_ground_truth(rows[whole])
     offsets = demos.offsets(picked)[:, :2]
     result: dict[str, Any] = {"frames": len(picked)}
     for name, step in (("executed", executed_steps - 1), ("chunk", last)):
