@@ -127,6 +127,39 @@ def test_every_method_gives_a_chunk_and_a_finite_loss(method):
     assert act_model.visual(feats).tokens.shape[1] == model.visual_tokens
 
 
+@pytest.mark.parametrize("loss", ["l1", "l2"])
+def test_the_action_loss_is_the_masked_mean_of_the_chosen_error(loss):
+    model = build_model(SMALL.replace(action_loss=loss), in_channels=24, grid=(16, 16))
+    actions = torch.randn(2, 10, 3)
+    predicted = actions + 0.5 * torch.randn(2, 10, 3)
+    mu = logvar = torch.zeros(2, 8)  # KL 0
+
+    class FixedChunk(torch.nn.Module):
+        def forward(self, tokens, actions=None, mask=None):
+            return predicted, mu, logvar
+
+    model.act = FixedChunk()
+    mask = torch.ones(2, 10, dtype=torch.bool)
+    mask[1, 4:] = False
+    _, parts = model(
+        {
+            "features": torch.randn(2, 24, 16, 16),
+            "actions": actions,
+            "mask": mask,
+            "progress": torch.zeros(2),
+        }
+    )
+    error = (predicted - actions)[mask]
+    expected = error.abs().mean() if loss == "l1" else error.square().mean()
+    assert parts[loss] == pytest.approx(float(expected), rel=1e-5)
+    assert parts["kl"] == 0.0
+
+
+def test_an_unknown_action_loss_is_refused_naming_the_field():
+    with pytest.raises(ValueError, match="action_loss"):
+        build_model(SMALL.replace(action_loss="huber"), in_channels=24, grid=(16, 16))
+
+
 def test_gradients_reach_slot_and_attention_through_the_action_loss_alone():
     torch.manual_seed(0)
     config = SMALL.replace(beta_kl=0.0, gamma_progress=0.0)

@@ -131,6 +131,12 @@ class PolicyConfig:
     the paper's eq. 8 as is). With s > 0 the L1 loss weighs errors relative to the size
     of the move, so that the few-um fine alignment is not drowned by the approach's
     hundreds of um (data.dataset.NormStats; docs/policy.md)."""
+    action_loss: str = "l1"
+    """Loss of the action chunk: ``"l1"``, the paper's eq. 9, whose optimum is the
+    demonstrations' median move given the image; ``"l2"``, whose optimum is their mean.
+    Fine alignment's in-plane presses are sparse (a person waits to see each one), so
+    within the 2 executed steps most demonstrations of a visible 4-8 um offset have not
+    pressed yet: the median move is a quarter of the mean (docs/policy.md)."""
     switch_repeats: int = 0
     """Extra times each training frame within ``switch_window`` frames of the switch to
     threading (t_thr) enters an epoch's sample order, which is then cut back to the
@@ -202,6 +208,7 @@ ADDED_FIELDS = (
     "roi_locator",
     "roi_crop_px",
     "previous_frame_gap",
+    "action_loss",
 )
 """Fields added after config version 1; a config without them gets their default, which
 reproduces the older runs."""

@@ -23,7 +23,8 @@ unchanged on the projected map (``ACTPolicyModel.visual_input``). A ROI run
 
 Inputs are feature maps (B, C, H, W) from the (frozen, cached) backbone; actions are
 normalised chunks (B, k, 3). Each model is a ``policy.base.PolicyModel``; its loss
-(``forward``) is eq. 9: L1 + beta KL + gamma L2 progress.
+(``forward``) is eq. 9: L1 + beta KL + gamma L2 progress (``action_loss: "l2"``: the
+chunk's squared error instead of L1).
 """
 
 from __future__ import annotations
@@ -47,6 +48,8 @@ RAW_METHODS = ("dinov3act", "microact3d")
 """The ``PolicyConfig.method`` values of ACT on the raw feature map."""
 MODELS = ["microhookact", "microhookact_noadapt", *RAW_METHODS, "hlf"]
 """Every ``PolicyConfig.method`` this module builds (``policy.methods`` names them)."""
+ACTION_LOSSES = ("l1", "l2")
+"""``PolicyConfig.action_loss``: the losses of the action chunk."""
 
 
 @dataclass
@@ -266,12 +269,12 @@ class ACTPolicyModel(PolicyModel):
         )
         chunk, mu, logvar = self.act(visual.tokens, actions, mask)
         valid = mask[..., None].to(chunk.dtype)
-        l1 = (torch.abs(chunk - actions) * valid).sum() / (valid.sum() * actions.shape[-1]).clamp(
-            min=1
-        )
+        error = chunk - actions
+        error = error.abs() if self.config.action_loss == "l1" else error.square()
+        action = (error * valid).sum() / (valid.sum() * actions.shape[-1]).clamp(min=1)
         kl = kl_divergence(mu, logvar)
-        total = l1 + self.config.beta_kl * kl
-        parts = {"l1": l1.item(), "kl": kl.item()}
+        total = action + self.config.beta_kl * kl
+        parts = {self.config.action_loss: action.item(), "kl": kl.item()}
         if visual.progress is not None:
             l2 = F.mse_loss(visual.progress, batch["progress"])
             total = total + self.config.gamma_progress * l2
@@ -351,6 +354,11 @@ def build_model(config: PolicyConfig, in_channels: int, grid: tuple[int, int]) -
         raise ValueError(
             f"config field 'local_source': 'roi' replaces MicroHookACT's local tokens; "
             f"method {config.method!r} has none"
+        )
+    if config.action_loss not in ACTION_LOSSES:
+        raise ValueError(
+            f"config field 'action_loss': expected one of {ACTION_LOSSES}, got "
+            f"{config.action_loss!r}"
         )
     if config.method == "hlf":
         return HLFModel(config, in_channels, grid)
