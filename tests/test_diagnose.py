@@ -23,6 +23,7 @@ from microhook.evaluate.openloop import (
     Predictions,
     data_directory,
     predict,
+    press_timing,
     screen,
     teacher_forced,
     thread_steps,
@@ -224,6 +225,41 @@ def test_the_offsets_are_the_loop_seen_from_the_tip_in_the_camera_frame(demonstr
     frame = int(t["frame"][row])
     expected = ep.R_CR @ (ep.gt.loop_R[frame] - ep.gt.tip_R[frame])
     np.testing.assert_allclose(demonstrations.offsets(np.array([row]))[0], expected)
+
+
+def test_press_timing_reads_the_move_towards_the_loop(demonstrations):
+    rows = fine_rows(demonstrations)
+    offsets = demonstrations.offsets(rows)[:, :2]
+    targets = dict(demonstrations.targets)
+    actions = targets["actions"].copy()
+    steps = np.arange(1, actions.shape[1] + 1)
+    # Every step closes a tenth of the offset more; nothing moves in C's Z.
+    actions[rows, :, :2] = 0.1 * steps[None, :, None] * offsets[:, None, :]
+    actions[rows, :, 2] = 0.0
+    report = press_timing(replace(demonstrations, targets={**targets, "actions": actions}))
+    assert report["frames"] == len(rows)
+    size = np.linalg.norm(offsets, axis=1)
+    for r in report["table"]:
+        low, high = r["offset_um"]
+        picked = size[(size >= low) & (size < (high if high is not None else np.inf))]
+        assert r["frames"] == len(picked)
+        assert r["mean_um"] == pytest.approx(0.1 * r["steps"] * picked.mean())
+        assert r["median_um"] == pytest.approx(0.1 * r["steps"] * np.median(picked))
+        assert r["moved_share"] == pytest.approx(np.mean(0.1 * r["steps"] * picked > 0.5))
+    assert sum(r["frames"] for r in report["table"] if r["steps"] == 1) == len(rows)
+
+
+def test_the_press_timing_command_prints_and_writes_its_table(demos, tmp_path, capsys):
+    out = tmp_path / "timing.json"
+    assert (
+        main(["diagnose", "press-timing", str(demos), "--val-episodes", "1", "--out", str(out)])
+        == 0
+    )
+    printed = capsys.readouterr().out
+    assert "towards the loop, 2 episodes" in printed
+    report = json.loads(out.read_text())
+    assert report["episodes"] == 2 and report["table"]
+    assert {r["steps"] for r in report["table"]} <= {1, 2, 4, 10}
 
 
 def test_only_the_experts_thread_step_is_a_thread_step():

@@ -2,7 +2,9 @@
 
 ``diagnose open-loop RUN`` screens a run on its validation episodes, teacher-forced
 (``evaluate/openloop.py``): the switch to threading and the in-plane response against
-the demonstrations, written as JSON with a short table.
+the demonstrations, written as JSON with a short table. ``diagnose press-timing DEMOS``
+reads demonstrations alone: how soon fine alignment moves towards the loop, by offset,
+as median and mean (what an L1 and an L2 loss learn).
 """
 
 from __future__ import annotations
@@ -47,6 +49,21 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     add_device_arguments(open_loop)
     open_loop.set_defaults(func=_open_loop)
+    timing = checks.add_parser(
+        "press-timing",
+        help="how soon the demonstrations' fine alignment moves towards the loop, by "
+        "in-plane offset: median and mean (docs/policy.md, action_loss)",
+    )
+    timing.add_argument("data", type=Path, help="directory of episodes (demonstrations)")
+    timing.add_argument(
+        "--val-episodes",
+        type=int,
+        default=5,
+        help="held-out episodes left out, as in train (default 5): the training split is read",
+    )
+    timing.add_argument("--out", type=Path, help="also write the JSON summary here")
+    timing.add_argument("--json", action="store_true", help="print the JSON instead of the table")
+    timing.set_defaults(func=_press_timing)
 
 
 def _open_loop(args: argparse.Namespace) -> int:
@@ -63,4 +80,16 @@ def _open_loop(args: argparse.Namespace) -> int:
     out = args.out or args.run / f"open_loop_{args.checkpoint}.json"
     write_json_atomic(out, report)
     print(json.dumps(report, indent=2) if args.json else f"{format_table(report)}\nwritten: {out}")
+    return 0
+
+
+def _press_timing(args: argparse.Namespace) -> int:
+    from microhook.data.dataset import DatasetConfig, EpisodeDataset
+    from microhook.evaluate.openloop import Demonstrations, format_press_timing, press_timing
+
+    split = EpisodeDataset(args.data, "train", DatasetConfig(val_episodes=args.val_episodes))
+    report = press_timing(Demonstrations.from_split(split))
+    if args.out:
+        write_json_atomic(args.out, report)
+    print(json.dumps(report, indent=2) if args.json else format_press_timing(report))
     return 0

@@ -132,6 +132,20 @@ class Demonstrations:
         """The sample rows of episode ``episode``, in frame order."""
         return np.flatnonzero(self.targets["episode"] == episode)
 
+    def fine_chunks(self, rows: np.ndarray) -> np.ndarray:
+        """The rows of ``rows`` whose whole chunk is fine alignment: threading moves go
+        along R's Z, which has a component along C's y (the camera is tilted)."""
+        t = self.targets
+        last = t["actions"].shape[1] - 1
+        ahead = np.minimum(rows + last, len(t["frame"]) - 1)
+        whole = (
+            (t["stage"][rows] == Stage.FINE)
+            & (t["stage"][ahead] == Stage.FINE)
+            & (t["episode"][ahead] == t["episode"][rows])
+            & (t["frame"][ahead] == t["frame"][rows] + last)
+        )
+        return rows[whole]
+
     def with_ground_truth(self, rows: np.ndarray) -> np.ndarray:
         """The rows of ``rows`` whose episode has simulator ground truth."""
         known = np.array([offsets is not None for offsets in self.offsets_C])
@@ -320,16 +334,7 @@ def _correction(
     """The correction of fine alignment's in-plane offset (module docstring)."""
     t = demos.targets
     last = predictions.chunks.shape[1] - 1
-    # Frames whose whole chunk is fine alignment: the threading moves after t_thr go
-    # along R's Z, which has a component in C's y (the camera is tilted).
-    ahead = np.minimum(rows + last, len(t["frame"]) - 1)
-    whole = (
-        (t["stage"][rows] == Stage.FINE)
-        & (t["stage"][ahead] == Stage.FINE)
-        & (t["episode"][ahead] == t["episode"][rows])
-        & (t["frame"][ahead] == t["frame"][rows] + last)
-    )
-    picked = demos.with_ground_truth(rows[whole])
+    picked = demos.with_ground_truth(demos.fine_chunks(rows))
     offsets = demos.offsets(picked)[:, :2]
     result: dict[str, Any] = {"frames": len(picked)}
     for name, step in (("executed", executed_steps - 1), ("chunk", last)):
@@ -338,6 +343,63 @@ def _correction(
             "demonstration": slope(t["actions"][picked, step, :2].astype(np.float64), offsets),
         }
     return result
+
+
+PRESS_TIMING_BINS_UM = ((0.0, 2.0), (2.0, 4.0), (4.0, 8.0), (8.0, 16.0), (16.0, math.inf))
+"""In-plane offsets (um) by which ``press_timing`` groups the frames."""
+PRESS_TIMING_STEPS = (1, 2, 4, 10)
+"""Steps of the chunk at which ``press_timing`` reads the move."""
+
+
+def press_timing(demos: Demonstrations) -> dict[str, Any]:
+    """How soon the demonstrations move towards the loop in fine alignment, by offset.
+
+    Over the frames whose whole chunk is fine alignment (of episodes with ground truth):
+    the component towards the loop of the cumulative move after each of
+    ``PRESS_TIMING_STEPS`` steps, per bin of the in-plane offset: the share of frames
+    that moved more than 0.5 um towards it, and the move's median and mean, the optima
+    of an L1 and of an L2 loss on frames that look alike.
+    """
+    t = demos.targets
+    rows = demos.with_ground_truth(demos.fine_chunks(np.arange(len(t["frame"]))))
+    offsets = demos.offsets(rows)[:, :2]
+    size = np.linalg.norm(offsets, axis=1)
+    table = []
+    for low, high in PRESS_TIMING_BINS_UM:
+        picked = (size >= low) & (size < high)
+        for step in PRESS_TIMING_STEPS:
+            if step > t["actions"].shape[1] or not picked.any():
+                continue
+            moves = t["actions"][rows[picked], step - 1, :2].astype(np.float64)
+            towards = (moves * offsets[picked]).sum(axis=1) / size[picked]
+            table.append(
+                {
+                    "offset_um": [low, None if math.isinf(high) else high],
+                    "frames": int(picked.sum()),
+                    "steps": step,
+                    "moved_share": float(np.mean(towards > 0.5)),
+                    "median_um": float(np.median(towards)),
+                    "mean_um": float(towards.mean()),
+                }
+            )
+    return {"episodes": len(demos.names), "frames": len(rows), "table": table}
+
+
+def format_press_timing(report: dict[str, Any]) -> str:
+    """``press_timing``'s table as plain text."""
+    lines = [
+        f"fine alignment's move towards the loop, {report['episodes']} episodes, "
+        f"{report['frames']} frames whose chunk is all fine alignment",
+        f"  {'offset um':<11}{'frames':>7}{'steps':>6}{'moved':>7}{'median':>8}{'mean':>7}",
+    ]
+    for r in report["table"]:
+        low, high = r["offset_um"]
+        span = f"{low:g}-{high:g}" if high is not None else f">= {low:g}"
+        lines.append(
+            f"  {span:<11}{r['frames']:>7}{r['steps']:>6}{100 * r['moved_share']:>6.0f}%"
+            f"{r['median_um']:>8.2f}{r['mean_um']:>7.2f}"
+        )
+    return "\n".join(lines)
 
 
 def _switch_sources(
