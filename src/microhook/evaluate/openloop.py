@@ -1,5 +1,7 @@
 """Open-loop screening of a trained run on its validation episodes: the switch to
-threading and the in-plane response, teacher-forced on the demonstrations' own frames.
+threading, the in-plane response and the correction of the offset to the loop,
+teacher-forced on the demonstrations' own frames; and the demonstrations' own press
+timing in fine alignment (``press_timing``).
 
 This module owns the screen: finding a run's validation episodes (the trainer's split,
 checked against the training episodes the run's ``norm_stats.json`` lists), running the
