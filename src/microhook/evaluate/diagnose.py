@@ -4,7 +4,9 @@
 (``evaluate/openloop.py``): the switch to threading and the in-plane response against
 the demonstrations, written as JSON with a short table. ``diagnose press-timing DEMOS``
 reads demonstrations alone: how soon fine alignment moves towards the loop, by offset,
-as median and mean (what an L1 and an L2 loss learn).
+as median and mean (what an L1 and an L2 loss learn). ``diagnose crossing SOURCE...``
+reads evaluations' rollouts or demonstrations: the in-plane miss at the loop's plane
+(``evaluate/crossing.py``).
 """
 
 from __future__ import annotations
@@ -64,6 +66,21 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     timing.add_argument("--out", type=Path, help="also write the JSON summary here")
     timing.add_argument("--json", action="store_true", help="print the JSON instead of the table")
     timing.set_defaults(func=_press_timing)
+    crossing = checks.add_parser(
+        "crossing",
+        help="the in-plane miss at the loop: the point's distance from the loop centre as "
+        "it comes down to the loop's plane, of evaluations or demonstrations "
+        "(docs/evaluation.md, 'The miss at the loop')",
+    )
+    crossing.add_argument(
+        "sources",
+        type=Path,
+        nargs="+",
+        help="an evaluation's rollouts.json (or its directory), or a directory of episodes",
+    )
+    crossing.add_argument("--out", type=Path, help="also write the JSON summaries here")
+    crossing.add_argument("--json", action="store_true", help="print the JSON instead of the table")
+    crossing.set_defaults(func=_crossing)
 
 
 def _open_loop(args: argparse.Namespace) -> int:
@@ -92,4 +109,17 @@ def _press_timing(args: argparse.Namespace) -> int:
     if args.out:
         write_json_atomic(args.out, report)
     print(json.dumps(report, indent=2) if args.json else format_press_timing(report))
+    return 0
+
+
+def _crossing(args: argparse.Namespace) -> int:
+    from microhook.evaluate.crossing import crossings_of, format_table, summarize
+
+    report = {str(source): summarize(crossings_of(source)) for source in args.sources}
+    if args.out:
+        write_json_atomic(args.out, report)
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print("\n".join(format_table(name, summary) for name, summary in report.items()))
     return 0
