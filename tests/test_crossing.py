@@ -102,7 +102,7 @@ def test_rows_without_the_loop_name_the_field(tmp_path):
 def test_the_experts_takes_come_down_within_the_hole(demos):
     summary = summarize(crossings_of(demos))
     assert summary["takes"] == 3 and summary["no_crossing"] == 0
-    # The clearance of the stepped tip (28 um) in the built-in loop's hole (50 um): 11 um.
+    # Within the stepped tip's clearance (28 um in the built-in loop's 50 um hole).
     assert summary["overall"]["median_um"] < 11.0
 
 
