@@ -1,4 +1,4 @@
-"""``microhook diagnose``: checks of a run, or of demonstrations, without closed-loop rollouts.
+"""``microhook diagnose``: checks of a run, its evaluations or demonstrations, running no rollout.
 
 ``diagnose open-loop RUN`` screens a run on its validation episodes, teacher-forced
 (``evaluate/openloop.py``): the switch to threading and the in-plane response against
@@ -21,7 +21,7 @@ from microhook.files import write_json_atomic
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        "diagnose", help="checks of a run or of demonstrations without closed-loop rollouts"
+        "diagnose", help="checks of a run, its evaluations or demonstrations, running no rollout"
     )
     checks = parser.add_subparsers(dest="check", required=True)
     open_loop = checks.add_parser(
