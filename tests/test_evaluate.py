@@ -297,6 +297,20 @@ def test_protocols_and_summary():
         assert table[name]["wilson95"] == pytest.approx(interval, abs=1e-5)
 
 
+def test_the_extended_protocol_holds_the_paper_protocol():
+    from microhook.sim.protocols import protocol_rows
+
+    extended = [{"setup": s, "seed": seed} for s, seed in reversed(protocol_jobs("extended"))]
+    paper = protocol_rows(extended, "paper")
+    assert [(r["setup"], r["seed"]) for r in paper] == protocol_jobs("paper")
+    assert protocol_rows(extended, "paper", per_setup=1) == paper[:1] + [
+        r for r in paper[10:] if r["seed"] == paper[0]["seed"]
+    ]
+    short = [r for r in extended if not (r["setup"] == "new_fme" and r["seed"] == 100_004)]
+    with pytest.raises(ValueError, match=r"29 of the 30 .*'new_fme' seed 100004 and 0 more"):
+        protocol_rows(short, "paper")
+
+
 def test_evaluate_cli_writes_rollouts_summary_and_videos(tmp_path):
     import json
 

@@ -181,6 +181,41 @@ def test_train_scope_grows_with_all_methods():
     assert method_config("microact3d", "cpu").backbone == "efficientnet_lite0"
 
 
+def test_extended_evaluation_gives_the_paper_protocol_its_rollouts(tmp_path, monkeypatch):
+    """With --extended each controller runs the extended protocol once; its paper
+    protocol is the extended rollouts of the paper's seeds, saved as its own entry."""
+    import microhook.evaluate.runner as runner
+    import microhook.reproduce as reproduce
+    from microhook.sim.protocols import protocol_jobs
+
+    ran: list[tuple[str, int]] = []
+
+    def fake_evaluate(spec, protocol, config, jobs):
+        ran.append((protocol, len(jobs)))
+        return [
+            {"setup": setup, "seed": seed, "success": seed % 3 == 0, "time_s": 12.0,
+             "outcome": "success" if seed % 3 == 0 else "fme_pushed", "who": spec.kind}
+            for setup, seed in jobs
+        ]  # fmt: skip
+
+    monkeypatch.setattr(runner, "evaluate", fake_evaluate)
+    monkeypatch.setattr(reproduce, "_controller_id", lambda spec: spec.kind)
+    options = reproduce.PipelineOptions(out=tmp_path, extended=True)
+    summary = reproduce._stage_evaluate(tmp_path, options)
+    assert ran == [("extended", 250), ("extended", 250)]  # MicroHookACT, the expert
+    for name in ("microhookact", "expert"):
+        paper = json.loads((tmp_path / "results" / f"{name}_paper.json").read_text())
+        assert [(r["setup"], r["seed"]) for r in paper] == protocol_jobs("paper")
+        assert summary[f"{name}/paper"]["overall"]["successes"] == sum(r["success"] for r in paper)
+        assert (tmp_path / "results" / f"{name}_paper.source.json").is_file()
+    assert "microhookact/paper" not in summary["seconds"]
+    # A rerun reuses both protocols' saved rollouts; without --extended, the paper ones.
+    ran.clear()
+    reproduce._stage_evaluate(tmp_path, options)
+    reproduce._stage_evaluate(tmp_path, reproduce.PipelineOptions(out=tmp_path))
+    assert ran == []
+
+
 @pytest.mark.slow
 def test_reproduce_with_corrections_evaluates_the_last_round(tmp_path, demos):
     """--corrections 2: each round corrects the previous round's policy, adds the takes

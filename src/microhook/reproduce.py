@@ -368,9 +368,12 @@ def _controller_id(spec: ControllerSpec) -> str:
 def _stage_evaluate(out: Path, options: PipelineOptions) -> dict[str, object]:
     """Every method (and the expert) on every protocol, reusing saved rollouts whose
     record matches. Locally one evaluation after another; with ``--ray`` every pending
-    one at once on the cluster, each saved as soon as its last rollout is back."""
+    one at once on the cluster, each saved as soon as its last rollout is back. With
+    ``--extended`` the paper protocol's rollouts are taken from the extended protocol's,
+    which hold them (``sim.protocols.protocol_rows``), rather than run twice."""
     from microhook.evaluate.rollout import RolloutConfig
     from microhook.evaluate.runner import evaluate, protocol_jobs, summarise
+    from microhook.sim.protocols import protocol_rows
 
     protocols = ["paper", "extended"] if options.extended else ["paper"]
     results_dir = out / "results"
@@ -385,6 +388,7 @@ def _stage_evaluate(out: Path, options: PipelineOptions) -> dict[str, object]:
     }
     specs["expert"] = ControllerSpec("expert")
     pending: dict[str, tuple[ControllerSpec, list[tuple[str, int]]]] = {}
+    within_extended: list[str] = []  # paper entries taken from the extended rollouts
     sources: dict[str, dict[str, object]] = {}
     tables: dict[str, object] = {}
     for protocol in protocols:
@@ -402,17 +406,22 @@ def _stage_evaluate(out: Path, options: PipelineOptions) -> dict[str, object]:
                 print(f"[evaluate] {path}: no source record (an older version); reused")
             if path.exists() and saved in (None, sources[entry]):
                 tables[entry] = summarise(json.loads(path.read_text()))
+            elif protocol == "paper" and "extended" in protocols:
+                within_extended.append(entry)
             else:
                 pending[entry] = (spec, protocol_jobs(protocol, options.rollouts_per_setup))
             summary[entry] = None  # keeps the methods' order
 
-    def save(entry: str, rollouts: list[dict[str, object]], started: float) -> None:
+    def save(entry: str, rollouts: list[dict[str, object]], started: float | None) -> None:
         name, protocol = entry.split("/")
         path = results_dir / f"{name}_{protocol}.json"
         write_json_atomic(path, rollouts)
         write_json_atomic(path.with_suffix(".source.json"), sources[entry])
-        seconds[entry] = time.perf_counter() - started
         tables[entry] = summarise(rollouts)
+        if started is None:
+            print(f"[evaluate] {name} {protocol}: taken from its extended rollouts")
+            return
+        seconds[entry] = time.perf_counter() - started
         print(f"[evaluate] {name} {protocol}: {seconds[entry]:.0f} s")
 
     if options.ray is not None and pending:
@@ -426,6 +435,10 @@ def _stage_evaluate(out: Path, options: PipelineOptions) -> dict[str, object]:
         if entry not in tables:
             started = time.perf_counter()
             save(entry, evaluate(spec, entry.split("/")[1], config, jobs=jobs), started)
+    for entry in within_extended:
+        name = entry.split("/")[0]
+        extended = json.loads((results_dir / f"{name}_extended.json").read_text())
+        save(entry, protocol_rows(extended, "paper", options.rollouts_per_setup), None)
     summary.update(tables)
     summary["seconds"] = seconds
     return summary

@@ -12,6 +12,8 @@ seed, so consecutive seeds test the blocks in sequence, as the paper does.
 
 from __future__ import annotations
 
+from typing import Any
+
 from microhook.sim.config import BUILTIN_SETUPS
 
 EVAL_SEED_BASE = 100_000
@@ -36,3 +38,24 @@ def protocol_jobs(protocol: str, per_setup: int | None = None) -> list[tuple[str
         for setup, count in PROTOCOLS[protocol].items()
         for i in range(count if per_setup is None else min(count, per_setup))
     ]
+
+
+def protocol_rows(
+    rows: list[dict[str, Any]], protocol: str, per_setup: int | None = None
+) -> list[dict[str, Any]]:
+    """The rollouts of ``protocol`` (at most ``per_setup`` per setup) among an evaluation's
+    ``rows`` (each with its ``setup`` and ``seed``), in the protocol's job order.
+
+    A protocol's seeds are the first ones of each setup, so the extended protocol's
+    rollouts hold the paper protocol's: a rollout's outcome depends only on its scene and
+    the controller, so they are the paper protocol's results, not a sample of them."""
+    by_job = {(row["setup"], row["seed"]): row for row in rows}
+    jobs = protocol_jobs(protocol, per_setup)
+    missing = [job for job in jobs if job not in by_job]
+    if missing:
+        setup, seed = missing[0]
+        raise ValueError(
+            f"the rollouts hold {len(jobs) - len(missing)} of the {len(jobs)} of protocol "
+            f"{protocol!r}: missing setup {setup!r} seed {seed} and {len(missing) - 1} more"
+        )
+    return [by_job[job] for job in jobs]
