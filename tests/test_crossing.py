@@ -14,6 +14,7 @@ from microhook.cli import main
 from microhook.evaluate.crossing import (
     crossing_offset,
     crossings_of,
+    format_table,
     rollout_crossings,
     summarize,
 )
@@ -88,6 +89,31 @@ def test_rollout_rows_are_turned_back_into_the_robot_frame(tmp_path):
     assert summary["by_outcome"]["fme_pushed"]["median_um"] == pytest.approx(11.0)
     assert summary["by_setup"]["standard"]["takes"] == 2
     assert summary["no_crossing"] == 0
+
+
+def test_a_take_that_hovers_is_told_by_its_heights(tmp_path, capsys):
+    """A take that never comes down is summarised by where it started and the closest
+    it came, apart from those that crossed."""
+    hover_R, loop_R = descent((0.0, 0.0), 1500.0, 1.0, cycles=60)  # 59 um down in 60 cycles
+    rows = [
+        rollout_row("standard", "success", (1.0, 0.0)),
+        {"setup": "new_background", "outcome": "time_limit",
+         "positions_C": (hover_R @ R_CR.T).tolist(), "loop_C": (loop_R @ R_CR.T).tolist()},
+    ]  # fmt: skip
+    (tmp_path / "rollouts.json").write_text(json.dumps(rows))
+    crossings = crossings_of(tmp_path)
+    assert crossings[0].start_height_um == pytest.approx(30.0)
+    assert crossings[0].closest_height_um < 0.0  # went on below the plane
+    assert crossings[1].offset_um is None
+    assert crossings[1].start_height_um == pytest.approx(1500.0)
+    assert crossings[1].closest_height_um == pytest.approx(1441.0)
+    summary = summarize(crossings)
+    heights = summary["no_crossing_heights"]
+    assert list(heights) == ["time_limit"]
+    assert heights["time_limit"]["closest"]["median_um"] == pytest.approx(1441.0)
+    assert summary["start_height_by_outcome"]["success"]["median_um"] == pytest.approx(30.0)
+    text = format_table("eval", summary)
+    assert "never down, time_limit: n=1, started 1500 um above the loop, came within 1441" in text
 
 
 def test_rows_without_the_loop_name_the_field(tmp_path):

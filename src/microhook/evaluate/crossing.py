@@ -9,7 +9,9 @@ take's first cycle: a rim pushed or dragged moves the loop with the needle, and 
 the moved loop a needle pressing the electrode would never reach its plane. The crossing
 is the first cycle at which the point is at or below that centre's height (R's Z, +
 down), interpolated linearly between that cycle and the one before; a take that never
-comes down that far has none.
+comes down that far has none. A take that never does is told by its heights above the
+loop's plane: where it started and the closest it came (a policy that hovers far above
+the loop until the time limit, against one that came down beside it).
 
 Sources: a ``rollouts.json`` of ``microhook evaluate`` (positions and loop in {C}, turned
 back to {R} with the rotation of each row's setup), or a directory of HDF5 episodes
@@ -40,6 +42,10 @@ class Crossing:
     offset_um: float | None
     """In-plane distance of the point from the loop centre at the crossing; None: the
     point never came down to the loop's plane."""
+    start_height_um: float = 0.0
+    """Height of the point above the loop's plane at the first cycle (R's -Z)."""
+    closest_height_um: float = 0.0
+    """Its least height above that plane (negative: it went below)."""
 
 
 def crossing_offset(tip_R: np.ndarray, loop_R: np.ndarray) -> float | None:
@@ -60,6 +66,12 @@ def crossing_offset(tip_R: np.ndarray, loop_R: np.ndarray) -> float | None:
     above, at = offset[t - 1], offset[t]
     share = -above[2] / (at[2] - above[2])
     return float(np.hypot(*(above[:2] + share * (at[:2] - above[:2]))))
+
+
+def _crossing(setup: str, outcome: str, tip_R: np.ndarray, loop_R: np.ndarray) -> Crossing:
+    offset = crossing_offset(tip_R, loop_R)
+    height = loop_R[0, 2] - np.asarray(tip_R, float)[:, 2]  # Z is down
+    return Crossing(setup, outcome, offset, float(height[0]), float(height.min()))
 
 
 def _rotation(setup: str, cache: dict[str, np.ndarray]) -> np.ndarray:
@@ -90,7 +102,7 @@ def rollout_crossings(path: Path) -> list[Crossing]:
             raise ValueError(
                 f"{path}: row {i}: 'positions_C' has {len(tip_R)} cycles, 'loop_C' {len(loop_R)}"
             )
-        crossings.append(Crossing(row["setup"], row["outcome"], crossing_offset(tip_R, loop_R)))
+        crossings.append(_crossing(row["setup"], row["outcome"], tip_R, loop_R))
     return crossings
 
 
@@ -104,8 +116,9 @@ def episode_crossings(directory: Path) -> list[Crossing]:
         episode = read_episode(file, images=False)
         if episode.gt is None:
             continue
-        offset = crossing_offset(episode.gt.tip_R, episode.gt.loop_R)
-        crossings.append(Crossing(episode.setup, episode.outcome, offset))
+        crossings.append(
+            _crossing(episode.setup, episode.outcome, episode.gt.tip_R, episode.gt.loop_R)
+        )
     if not crossings:
         raise ValueError(f"{directory}: no episode has simulator ground truth (gt/)")
     return crossings
@@ -135,11 +148,24 @@ def _statistics(offsets: Iterable[float]) -> dict[str, Any]:
 
 def summarize(crossings: list[Crossing]) -> dict[str, Any]:
     """Median and quartiles of the miss overall, by outcome and by setup, with the takes
-    that never reached the loop's plane counted apart."""
+    that never reached the loop's plane counted apart (their start and closest heights
+    above it, by outcome)."""
     reached = [c for c in crossings if c.offset_um is not None]
+    above = [c for c in crossings if c.offset_um is None]
     return {
         "takes": len(crossings),
-        "no_crossing": len(crossings) - len(reached),
+        "no_crossing": len(above),
+        "no_crossing_heights": {
+            outcome: {
+                "start": _statistics(c.start_height_um for c in above if c.outcome == outcome),
+                "closest": _statistics(c.closest_height_um for c in above if c.outcome == outcome),
+            }
+            for outcome in sorted({c.outcome for c in above})
+        },
+        "start_height_by_outcome": {
+            outcome: _statistics(c.start_height_um for c in crossings if c.outcome == outcome)
+            for outcome in sorted({c.outcome for c in crossings})
+        },
         "overall": _statistics(c.offset_um for c in reached),
         "by_outcome": {
             outcome: _statistics(c.offset_um for c in reached if c.outcome == outcome)
@@ -165,4 +191,10 @@ def format_table(name: str, summary: dict[str, Any]) -> str:
     lines = [f"{name}: {takes} takes, {missing} never at the loop's plane"]
     lines.append(line("all", summary["overall"]))
     lines += [line(outcome, stats) for outcome, stats in summary["by_outcome"].items()]
+    for outcome, heights in summary["no_crossing_heights"].items():
+        start, closest = heights["start"], heights["closest"]
+        lines.append(
+            f"  never down, {outcome}: n={start['takes']}, started {start['median_um']:.0f} um "
+            f"above the loop, came within {closest['median_um']:.0f} um (medians)"
+        )
     return "\n".join(lines)
