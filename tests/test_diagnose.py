@@ -170,6 +170,22 @@ def test_a_policy_that_halves_the_in_plane_moves_has_gain_one_half(demonstration
     assert fine["xy"]["rms_um"] == pytest.approx(expected)
 
 
+def test_a_policy_that_hovers_in_the_coarse_stage_has_mean_ratio_zero(demonstrations):
+    """Copying the demonstration moves as far on average (1); holding C's Z still in the
+    coarse stage moves none of its descent (0), which a gain about the mean cannot see."""
+    copy = screen(demonstrations, copied(demonstrations), EXECUTED)["summary"]["response"]
+    assert copy["coarse"]["z"]["frames"] > 0
+    for stage in ("coarse", "fine"):
+        assert copy[stage]["z"]["mean_ratio"] == pytest.approx(1.0)
+    hovering = copied(demonstrations)
+    coarse = demonstrations.targets["stage"] == Stage.COARSE
+    hovering.chunks[coarse, :, 2] = 0.0
+    response = screen(demonstrations, hovering, EXECUTED)["summary"]["response"]
+    assert response["coarse"]["z"]["mean_ratio"] == pytest.approx(0.0, abs=1e-12)
+    assert response["coarse"]["xy"]["mean_ratio"] == pytest.approx(1.0)
+    assert response["coarse"]["z"]["episode_median"]["mean_ratio"] == pytest.approx(0.0)
+
+
 def test_a_policy_that_ignores_the_image_has_no_gain(demonstrations):
     predictions = copied(demonstrations)
     predictions.chunks[:] = demonstrations.targets["actions"].mean(axis=0)

@@ -34,12 +34,16 @@ Definitions (frames are control cycles, 150 ms apart):
 * The lag is the policy's switch minus t_thr, in cycles: an episode switches **early**
   below 0, **on time** from 0 to ``LATE_CYCLES``, **late** beyond, or **never**.
 * The **response** compares, over the frames of one stage label (``data.targets.Stage``:
-  fine alignment, threading), the move a closed-loop call executes (the chunk's
-  cumulative step ``executed_steps``) with the demonstration's: the gain is the
+  the coarse moves and approach, fine alignment, threading), the move a closed-loop
+  call executes (the chunk's cumulative step ``executed_steps``) with the
+  demonstration's: the gain is the
   least-squares slope of the policy's move on the demonstration's, each axis about its
   own mean (for x and y together: one slope for both axes), the correlation Pearson's
   (pooled the same way) and the error the root mean square of the move's difference
-  (um; for x and y, of its in-plane length).
+  (um; for x and y, of its in-plane length). Its mean ratio is the policy's mean move
+  projected on the demonstration's mean move, over that move's length squared: 1 when on
+  average it moves as far, 0 when it stays put (a policy that hovers far above the loop
+  has a coarse C-Z mean ratio near 0, whatever its gain).
 * The **correction** asks whether the in-plane moves of fine alignment close the
   needle's in-plane offset from the loop, ``R_CR (loop_R - tip_R)`` in C's x and y (the
   episode's true positions), on the frames whose chunk of k moves is all fine alignment
@@ -85,7 +89,7 @@ LATE_CYCLES = 2
 """A switch later than this many cycles after the demonstration's is late."""
 PROGRESS_AT_SWITCH = 0.0
 """Eq. 6's progress at t_thr: negative before, positive while threading."""
-RESPONSE_STAGES = {"fine": Stage.FINE, "threading": Stage.THREADING}
+RESPONSE_STAGES = {"coarse": Stage.COARSE, "fine": Stage.FINE, "threading": Stage.THREADING}
 """The stage labels the response is measured on, by their name in the summary."""
 AXES = {"xy": (0, 1), "x": (0,), "y": (1,), "z": (2,)}
 """Components of {C} compared by the response, by their name in the summary."""
@@ -288,10 +292,11 @@ def switch_record(frame: int | None, demonstrated: int) -> dict[str, Any]:
 
 def response(predicted: np.ndarray, demonstrated: np.ndarray) -> dict[str, Any]:
     """Gain, correlation and RMS error (um) of (N, axes) predicted moves against the
-    demonstrated ones, each axis about its own mean; None where undefined."""
+    demonstrated ones, each axis about its own mean, and the ratio of their mean moves
+    (module docstring); None where undefined."""
     n = len(predicted)
     if n == 0:
-        return {"frames": 0, "gain": None, "correlation": None, "rms_um": None}
+        return {"frames": 0, "gain": None, "correlation": None, "rms_um": None, "mean_ratio": None}
     p = predicted - predicted.mean(axis=0)
     d = demonstrated - demonstrated.mean(axis=0)
     covariance, p_var, d_var = float((p * d).sum()), float((p * p).sum()), float((d * d).sum())
@@ -299,7 +304,16 @@ def response(predicted: np.ndarray, demonstrated: np.ndarray) -> dict[str, Any]:
     gain = covariance / d_var if d_var > tiny else None
     correlation = covariance / math.sqrt(p_var * d_var) if min(p_var, d_var) > tiny else None
     rms = math.sqrt(float(((predicted - demonstrated) ** 2).sum(axis=1).mean()))
-    return {"frames": n, "gain": gain, "correlation": correlation, "rms_um": rms}
+    mean_p, mean_d = predicted.mean(axis=0), demonstrated.mean(axis=0)
+    length = float(mean_d @ mean_d)
+    mean_ratio = float(mean_p @ mean_d) / length if length > 1e-12 else None
+    return {
+        "frames": n,
+        "gain": gain,
+        "correlation": correlation,
+        "rms_um": rms,
+        "mean_ratio": mean_ratio,
+    }
 
 
 def _stage_response(
@@ -496,7 +510,7 @@ def _response_summary(
         for axis, values in axes.items():
             values["episode_median"] = {
                 key: _median([e["response"][stage][axis][key] for e in episodes])
-                for key in ("gain", "correlation", "rms_um")
+                for key in ("gain", "correlation", "rms_um", "mean_ratio")
             }
     return pooled
 
@@ -671,14 +685,14 @@ def format_table(report: dict[str, Any]) -> str:
     lines += [
         f"response: the executed move ({report['executed_steps']} steps) against the "
         "demonstration's, all frames of the stage",
-        f"  {'stage':<11}{'axes':<6}{'gain':>7}{'corr':>7}{'rms um':>8}{'frames':>8}",
+        f"  {'stage':<11}{'axes':<6}{'gain':>7}{'corr':>7}{'rms um':>8}{'mean':>7}{'frames':>8}",
     ]
     for stage, axes in report["summary"]["response"].items():
         for axis in ("xy", "z"):
             r = axes[axis]
             lines.append(
                 f"  {stage:<11}{axis:<6}{_number(r['gain']):>7}{_number(r['correlation']):>7}"
-                f"{_number(r['rms_um']):>8}{r['frames']:>8}"
+                f"{_number(r['rms_um']):>8}{_number(r['mean_ratio']):>7}{r['frames']:>8}"
             )
     correction = report["summary"]["correction"]
     lines += [
