@@ -127,6 +127,17 @@ def test_val_split_and_dataloader_workers(root: Path) -> None:
     assert batches[0]["actions"].shape == (5, 4, 3)
 
 
+def test_the_all_split_holds_every_usable_episode(root: Path) -> None:
+    everything = EpisodeDataset(root, "all", CONFIG)
+    train, val = EpisodeDataset(root, "train", CONFIG), EpisodeDataset(root, "val", CONFIG)
+    assert everything.episodes == train.episodes + val.episodes
+    assert len(everything) == len(train) + len(val)
+    with pytest.raises(ValueError, match="norm stats come from the training split"):
+        compute_norm_stats(everything)
+    with pytest.raises(ValueError, match="expected 'train', 'val' or 'all'"):
+        EpisodeDataset(root, "test", CONFIG)
+
+
 def test_norm_stats_use_valid_training_entries_only(root: Path, tmp_path: Path) -> None:
     ds = EpisodeDataset(root, "train", CONFIG)
     stats = compute_norm_stats(ds)

@@ -394,6 +394,26 @@ def test_the_command_screens_the_runs_validation_episode(tiny_run, demos, tmp_pa
     assert json.loads((tiny_run / "open_loop_best.json").read_text()) == printed
 
 
+def test_held_out_episodes_are_screened_all(tiny_run, demos, tmp_path, capsys):
+    """--held-out screens every usable episode of a directory the run never trained on,
+    and takes neither --data nor --val-episodes."""
+    out = tmp_path / "held_out.json"
+    command = ["diagnose", "open-loop", str(tiny_run), "--held-out", str(demos), "--out", str(out)]
+    assert main(command) == 0
+    assert "on 3 held-out episodes of" in capsys.readouterr().out
+    report = json.loads(out.read_text())
+    assert report["held_out"] is True and report["val_episodes"] == 3
+    names = [e["episode"] for e in report["episodes"]]
+    assert names == [p.name for p in sorted(demos.glob("episode_*.h5"))]
+    assert set(report["summary"]["response"]) == {"coarse", "fine", "threading"}
+    assert "without --data and --val-episodes" in refused(
+        capsys, tiny_run, "--held-out", demos, "--data", demos
+    )
+    assert "no such directory of episodes (--held-out)" in refused(
+        capsys, tiny_run, "--held-out", tmp_path / "none"
+    )
+
+
 def test_a_trained_backbone_computes_the_features_the_cache_holds(tiny_run, demos):
     policy = Policy.load(tiny_run)
     _, val_set = training_splits(policy.config, demos, 1)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any, ClassVar, Literal, TypeVar
 
@@ -39,7 +39,8 @@ from microhook.data.targets import (
 )
 from microhook.files import write_text_atomic
 
-Split = Literal["train", "val"]
+Split = Literal["train", "val", "all"]
+"""``all``: every usable episode, for episodes held out from a training elsewhere."""
 ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 
 
@@ -128,13 +129,16 @@ class EpisodeDataset(Dataset[dict[str, torch.Tensor]]):
     def __init__(
         self, root: PathLike, split: Split = "train", config: DatasetConfig = DatasetConfig()
     ) -> None:
-        if split not in ("train", "val"):
-            raise ValueError(f"split: expected 'train' or 'val', got {split!r}")
+        if split not in ("train", "val", "all"):
+            raise ValueError(f"split: expected 'train', 'val' or 'all', got {split!r}")
         self.root = Path(root)
         self.split = split
         self.config = config
-        train, val = split_episodes(root, config)
-        self.episodes: list[Path] = train if split == "train" else val
+        if split == "all":
+            self.episodes: list[Path] = split_episodes(root, replace(config, val_episodes=0))[0]
+        else:
+            train, val = split_episodes(root, config)
+            self.episodes = train if split == "train" else val
         self._targets = [_targets(p, config) for p in self.episodes]
         shapes = {read_episode_meta(p).image_shape for p in self.episodes}
         if len(shapes) > 1:

@@ -42,6 +42,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="held-out episodes, as given to train (default: the usable episodes of "
         "--data beyond the training episodes the run's norm_stats.json lists)",
     )
+    open_loop.add_argument(
+        "--held-out",
+        type=Path,
+        help="screen every episode of this directory instead, episodes the run never saw "
+        "(for example `microhook collect --setup new_background` takes); not with --data",
+    )
     open_loop.add_argument("--checkpoint", default="best", choices=["best", "last"])
     open_loop.add_argument(
         "--out", type=Path, help="JSON summary (default: RUN/open_loop_CHECKPOINT.json)"
@@ -91,6 +97,7 @@ def _open_loop(args: argparse.Namespace) -> int:
         args.data,
         checkpoint=args.checkpoint,
         val_episodes=args.val_episodes,
+        held_out=args.held_out,
         device=args.device,
         precision=args.precision,
     )

@@ -586,21 +586,35 @@ def teacher_forced(
     *,
     checkpoint: str = "best",
     val_episodes: int | None = None,
+    held_out: Path | None = None,
     device: str = "auto",
     precision: str = "auto",
     cache: FeatureCache | None = None,
     progress: bool = False,
 ) -> tuple[Demonstrations, Predictions, dict[str, Any]]:
     """``run``'s ``checkpoint`` on every frame of its validation episodes of ``data`` (see
-    :func:`data_directory`, :func:`validation_split`): the episodes, the predictions and
-    a record of what was run."""
+    :func:`data_directory`, :func:`validation_split`), or of every usable episode in
+    ``held_out`` (episodes the run never saw, such as the scripted expert's takes on
+    another setup): the episodes, the predictions and a record of what was run."""
     run = Path(run)
     if not (run / "config.json").is_file():
         raise FileNotFoundError(f"{run}: not a training run (no {run / 'config.json'})")
     policy = Policy.load(run, checkpoint, device=device, precision=precision)
     config = policy.config
-    data = data_directory(run, data)
-    val_set, val_count = validation_split(run, config, policy.stats, data, val_episodes)
+    if held_out is not None:
+        if data is not None or val_episodes is not None:
+            raise ValueError(
+                "--held-out screens every episode of its directory: give it without --data "
+                "and --val-episodes"
+            )
+        if not Path(held_out).is_dir():
+            raise FileNotFoundError(f"{held_out}: no such directory of episodes (--held-out)")
+        data = Path(held_out)
+        val_set = EpisodeDataset(data, "all", DatasetConfig(chunk=config.chunk, rho=config.rho_um))
+        val_count = len(val_set.episodes)
+    else:
+        data = data_directory(run, data)
+        val_set, val_count = validation_split(run, config, policy.stats, data, val_episodes)
     demos = Demonstrations.from_split(val_set)
     sources = feature_sources(val_set, val_set, 0, config.seed)[-1]
     features: Features
@@ -642,6 +656,7 @@ def teacher_forced(
         "checkpoint": checkpoint,
         "method": config.method,
         "data": str(data),
+        "held_out": held_out is not None,
         "val_episodes": val_count,
         "executed_steps": config.executed_steps,
         "features": origin,
@@ -666,7 +681,8 @@ def format_table(report: dict[str, Any]) -> str:
     count = report["val_episodes"]
     lines = [
         f"open-loop screen of {report['run']} ({report['method']}, {report['checkpoint']}) "
-        f"on {count} validation episode{'s' if count > 1 else ''} of {report['data']}",
+        f"on {count} {'held-out' if report.get('held_out') else 'validation'} "
+        f"episode{'s' if count > 1 else ''} of {report['data']}",
         f"switch to threading: lag = policy - demonstration (cycles; late: > "
         f"{report['late_cycles']}); thread step {report['thread_step_um']:.1f} um",
         f"  {'from':<10}{'median lag':>11}{'early':>7}{'on time':>9}{'late':>6}{'never':>7}",
