@@ -42,9 +42,9 @@ class Crossing:
     offset_um: float | None
     """In-plane distance of the point from the loop centre at the crossing; None: the
     point never came down to the loop's plane."""
-    start_height_um: float = 0.0
+    start_height_um: float
     """Height of the point above the loop's plane at the first cycle (R's -Z)."""
-    closest_height_um: float = 0.0
+    closest_height_um: float
     """Its least height above that plane (negative: it went below)."""
 
 
