@@ -339,3 +339,12 @@ def test_the_cli_resumes_a_run_with_its_own_config(demos, tmp_path, capsys):
     assert main([*common, "--resume", "--method", "hlf", "--set", "epochs=3"]) == 2
     assert "--preset and --method do not apply" in capsys.readouterr().err
     assert len(json.loads((run / "history.json").read_text())) == 2
+
+
+def test_the_colour_filter_reaches_the_augmented_copies_only(demos):
+    train_set, val_set = _splits(demos)
+    plain = feature_sources(train_set, val_set, 1, 0)
+    tinted = feature_sources(train_set, val_set, 1, 0, colour_filter=0.8)
+    assert [e for _, e in tinted[0]] == [e for _, e in plain[0]]  # clean frames as they were
+    assert {e["augment"]["colour_filter"] for _, e in tinted[1]} == {0.8}
+    assert all("colour_filter" not in e["augment"] for _, e in plain[1])

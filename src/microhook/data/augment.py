@@ -31,6 +31,11 @@ class AugmentSpec:
     """Relative saturation change."""
     hue_deg: float = 8.0
     """Hue rotation (degrees)."""
+    colour_filter: float = 0.0
+    """A random coloured filter in the light path (a tinted sheet behind the electrode,
+    a filter, the lamp's colour): each channel is scaled by its own transmission, drawn
+    uniformly in [1 - colour_filter, 1]. 0: off. Hue rotation cannot stand in for it: a
+    bright field is nearly grey, and rotating a grey's hue leaves it grey."""
     illumination: float = 0.15
     """Amplitude of a random linear illumination gradient across the image."""
     blur_probability: float = 0.5
@@ -43,7 +48,10 @@ class AugmentSpec:
     """Largest shift along each image axis."""
 
     def as_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        values = dataclasses.asdict(self)
+        if not self.colour_filter:  # absent when off: the cache keys stay as they were
+            del values["colour_filter"]
+        return values
 
 
 def augment(image: np.ndarray, spec: AugmentSpec, rng: np.random.Generator) -> np.ndarray:
@@ -65,6 +73,8 @@ def augment(image: np.ndarray, spec: AugmentSpec, rng: np.random.Generator) -> n
         hsv[..., 1] * (1.0 + rng.uniform(-spec.saturation, spec.saturation)), 0, 1
     )
     x = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+    if spec.colour_filter:  # drawn only when on: the other draws stay as they were
+        x *= rng.uniform(1.0 - spec.colour_filter, 1.0, size=3).astype(np.float32)
     mean = x.mean()
     x = (x - mean) * (1.0 + rng.uniform(-spec.contrast, spec.contrast)) + mean
     x *= 1.0 + rng.uniform(-spec.brightness, spec.brightness)

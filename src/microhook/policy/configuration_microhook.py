@@ -124,6 +124,10 @@ class PolicyConfig:
     """Passes over the training split."""
     augment_copies: int = 2
     """Augmented copies per frame whose frozen features are cached (plus the clean one)."""
+    augment_colour_filter: float = 0.0
+    """Strength of the augmentation's random colour filter (data.augment.AugmentSpec's
+    ``colour_filter``: each channel's transmission drawn in [1 - value, 1]; 0: off). The
+    paper's 'random color jitter' gives no strengths (docs/policy.md)."""
     grad_clip: float = 10.0
     """Gradient-norm clip."""
     action_compand_um: float = 0.0
@@ -209,6 +213,7 @@ ADDED_FIELDS = (
     "roi_crop_px",
     "previous_frame_gap",
     "action_loss",
+    "augment_colour_filter",
 )
 """Fields added after config version 1; a config without them gets their default, which
 reproduces the older runs."""

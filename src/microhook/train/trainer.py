@@ -107,6 +107,7 @@ def feature_sources(
     copies: int,
     seed: int,
     previous_gap: int = 0,
+    colour_filter: float = 0.0,
 ) -> list[list[Source]]:
     """Per episode, the sources of the clean training frames, of each of their ``copies``
     augmented copies, and of the clean validation frames, in that order: one list per
@@ -116,14 +117,15 @@ def feature_sources(
     scene's, not the augmentation's (the clean copies' previous frames are their own
     rows)."""
     clean = [EpisodeFrames(path) for path in train_set.episodes]
+    spec = AugmentSpec(colour_filter=colour_filter)
     arrays: list[list[Source]] = [[(frames, {"augment": None}) for frames in clean]]
     for c in range(1, copies + 1):
-        augmented = [AugmentedFrames(frames, AugmentSpec(), c, seed) for frames in clean]
+        augmented = [AugmentedFrames(frames, spec, c, seed) for frames in clean]
         arrays.append([(frames, frames.key_extra()) for frames in augmented])
     arrays.append([(EpisodeFrames(path), {"augment": None}) for path in val_set.episodes])
     if previous_gap:
         for c in range(1, copies + 1):
-            paired = [AugmentedFrames(f, AugmentSpec(), c, seed, previous_gap) for f in clean]
+            paired = [AugmentedFrames(f, spec, c, seed, previous_gap) for f in clean]
             arrays.append([(frames, frames.key_extra()) for frames in paired])
     return arrays
 
@@ -661,7 +663,12 @@ def prepare_features(
     train_set, val_set = training_splits(config, data, val_episodes)
     start = time.perf_counter()
     sources = feature_sources(
-        train_set, val_set, config.augment_copies, config.seed, config.previous_frame_gap
+        train_set,
+        val_set,
+        config.augment_copies,
+        config.seed,
+        config.previous_frame_gap,
+        config.augment_colour_filter,
     )
     backbone = backbone_for(config).to(resolve_device(device))
     cache = cache or FeatureCache()
@@ -777,7 +784,9 @@ def train(
         roi = training_cropper(config, backbone, run, resume, ranks.is_main).to(target)
     start = time.perf_counter()
     gap = config.previous_frame_gap
-    sources = feature_sources(train_set, val_set, config.augment_copies, config.seed, gap)
+    sources = feature_sources(
+        train_set, val_set, config.augment_copies, config.seed, gap, config.augment_colour_filter
+    )
     local: list[ConcatenatedFeatures] | None = None
     if in_step:
         inputs: list[Any] = [SplitFrames([f for f, _ in s]) for s in sources]
