@@ -6,7 +6,9 @@ the demonstrations, written as JSON with a short table. ``diagnose press-timing 
 reads demonstrations alone: how soon fine alignment moves towards the loop, by offset,
 as median and mean (what an L1 and an L2 loss learn). ``diagnose crossing SOURCE...``
 reads evaluations' rollouts or demonstrations: the in-plane miss at the loop's plane
-(``evaluate/crossing.py``).
+(``evaluate/crossing.py``). ``diagnose recolour SRC --like DIR --out OUT`` writes copies
+of SRC's episodes with DIR's mean colour (``data/recolour.py``), for an open-loop screen
+that tells a colour shift from the rest of a setup's change.
 """
 
 from __future__ import annotations
@@ -87,6 +89,17 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     crossing.add_argument("--out", type=Path, help="also write the JSON summaries here")
     crossing.add_argument("--json", action="store_true", help="print the JSON instead of the table")
     crossing.set_defaults(func=_crossing)
+    recolour = checks.add_parser(
+        "recolour",
+        help="copies of episodes with another set's mean colour (layout and texture kept), "
+        "to screen with open-loop --held-out (docs/evaluation.md, 'Colour alone')",
+    )
+    recolour.add_argument("source", type=Path, help="directory of episodes to copy")
+    recolour.add_argument(
+        "--like", type=Path, required=True, help="directory of episodes whose mean colour to take"
+    )
+    recolour.add_argument("--out", type=Path, required=True, help="new directory for the copies")
+    recolour.set_defaults(func=_recolour)
 
 
 def _open_loop(args: argparse.Namespace) -> int:
@@ -129,4 +142,15 @@ def _crossing(args: argparse.Namespace) -> int:
         print(json.dumps(report, indent=2))
     else:
         print("\n".join(format_table(name, summary) for name, summary in report.items()))
+    return 0
+
+
+def _recolour(args: argparse.Namespace) -> int:
+    from microhook.data.recolour import recolour
+
+    record = recolour(args.source, args.like, args.out)
+    print(
+        f"wrote {record['episodes']} episodes to {args.out}: mean RGB "
+        f"{record['source_mean_rgb']} -> {record['target_mean_rgb']} (gains {record['gains']})"
+    )
     return 0
